@@ -1,0 +1,107 @@
+"""Perceptual features that need no download (stand-in for App. B's VGG-19, Eq. 12).
+
+The paper compares images through the activations of a pre-trained VGG-19 at four layers,
+upsampled to the input resolution. Pre-trained weights are not available here, so
+``FilterBankFeatures`` uses a fixed filter bank instead: **local contrast normalisation**
+of the luminance at a few scales. At scale sigma (pixels), with ``G`` a Gaussian,
+
+    mu = G * Y,   var = G * (Y - mu)^2,   f = c (Y - mu) / sqrt(var + c^2).
+
+Why this and not colour or edge filters: the appearance loss compares *different instances*
+(other colours) under Lambertian shading ``albedo x shading``. Dropping colour and dividing
+by the local contrast removes most of a multiplicative albedo change, while shading and
+part boundaries, which follow the geometry, remain. Measured on ``data_synth`` batches with
+ground-truth geometry (3 seeds, min-k with k = 6 of 10, loss at a wrong pose / loss at the
+true pose; larger is better): car (perspective), azimuth error 5/10/20/40 deg: 1.12/1.25/
+1.38/1.55 for these features vs 1.06/1.12/1.19/1.28 photometric; face (orthographic):
+1.10/1.20/1.32/1.42 vs 1.04/1.11/1.22/1.43. Colour + Gaussian-derivative edge strength
+scored below photometric on the same test (car 1.03/1.07/1.13/1.25 on one seed).
+
+``c`` sets the contrast below which ``f`` is just ``Y - mu`` (flat regions stay quiet) and
+keeps ``f`` on the scale of image intensities, so one pseudo-Huber threshold suits both
+these features and ``PhotometricFeatures``, which returns the image itself (App. B
+Eq. 11, for comparison).
+
+Both are ``nn.Module``s with no trainable parameters (the filters are non-persistent
+buffers: they follow ``.to(device)`` and stay out of checkpoints); gradients flow through
+them to their input, which the texture loss needs.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+LUMINANCE = (0.299, 0.587, 0.114)
+"""Rec. 601 weights of R, G, B in the luminance Y."""
+
+
+def _check_images(images: torch.Tensor, channels: int | None = None) -> None:
+    if not isinstance(images, torch.Tensor) or images.dim() != 4 or not images.is_floating_point():
+        got = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
+        raise ValueError(f"images must be a float tensor of shape (B, C, H, W), got {got}")
+    if channels is not None and images.shape[1] != channels:
+        raise ValueError(f"images must have {channels} channels, got {images.shape[1]}")
+
+
+def gaussian_kernel(sigma: float) -> torch.Tensor:
+    """1D Gaussian of radius ceil(3 sigma), summing to 1: (2r+1,) float32."""
+    r = max(1, math.ceil(3 * sigma))
+    x = torch.arange(-r, r + 1, dtype=torch.float64)
+    g = torch.exp(-0.5 * (x / sigma) ** 2)
+    return (g / g.sum()).float()
+
+
+class FilterBankFeatures(nn.Module):
+    """Local contrast normalisation of the luminance at several scales (see module docstring).
+
+    Args:
+        sigmas: Gaussian scales in pixels of the input image, one feature map each.
+        contrast: c, the contrast floor and output scale.
+
+    Call with images (B, 3, H, W); returns a list with one (B, 1, H, W) map per scale
+    (replicate padding at the borders).
+    """
+
+    def __init__(self, sigmas: tuple[float, ...] = (4.0, 8.0), contrast: float = 0.1):
+        super().__init__()
+        if not sigmas or any(s <= 0 for s in sigmas):
+            raise ValueError(f"sigmas must be a non-empty tuple of scales > 0, got {sigmas}")
+        if not contrast > 0:
+            raise ValueError(f"contrast must be > 0, got {contrast}")
+        self.sigmas = tuple(float(s) for s in sigmas)
+        self.contrast = float(contrast)
+        self.register_buffer("luminance", torch.tensor(LUMINANCE).view(1, 3, 1, 1), persistent=False)
+        for n, s in enumerate(self.sigmas):
+            self.register_buffer(f"g{n}", gaussian_kernel(s), persistent=False)
+
+    @staticmethod
+    def blur(images: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """Separable Gaussian blur of each channel, replicate padding: (B, C, H, W) -> same."""
+        C, r = images.shape[1], g.numel() // 2
+        g = g.to(images.dtype)
+        h = F.pad(images, (r, r, r, r), mode="replicate")
+        h = F.conv2d(h, g.view(1, 1, 1, -1).expand(C, 1, 1, -1), groups=C)
+        return F.conv2d(h, g.view(1, 1, -1, 1).expand(C, 1, -1, 1), groups=C)
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        _check_images(images, 3)
+        Y = (images * self.luminance.to(images.dtype)).sum(1, keepdim=True)  # (B, 1, H, W)
+        c = self.contrast
+        out = []
+        for n in range(len(self.sigmas)):
+            g = getattr(self, f"g{n}")
+            centred = Y - self.blur(Y, g)
+            var = self.blur(centred * centred, g)
+            out.append(c * centred / torch.sqrt(var + c * c))
+        return out
+
+
+class PhotometricFeatures(nn.Module):
+    """The identity "feature extractor": ``[images]``, for plain photometric comparison."""
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        _check_images(images)
+        return [images]

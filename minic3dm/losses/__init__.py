@@ -1,0 +1,35 @@
+"""The losses of C3DM, one function per equation (Sec. 3.2, App. B, C, F).
+
+| function | paper |
+|---|---|
+| ``prior_loss`` | Eq. (4), NR-SFM prior L_pr |
+| ``reprojection_loss`` | Eq. (5), orthographic self-consistency L_repro |
+| ``ray_projection_loss`` | App. C Eq. (16), perspective ray-projection loss |
+| ``naive_perspective_reprojection_loss`` | App. C Eq. (15), for comparison only |
+| ``min_k_perceptual_loss`` | Eqs. (6-7), cross-image min-k perceptual loss |
+| ``emb_align_loss`` | Eq. (8), camera-embedding alignment |
+| ``mask_loss`` | Eq. (9), mask reprojection |
+| ``texture_loss`` | App. B Eq. (13), texture model |
+| ``LossWeights``, ``total_loss`` | App. F Eq. (19), the weighted total |
+
+Equation numbers follow the paper's continuous numbering, appendix included (as in
+``minic3dm.geometry``): Eq. (10) is d_pcl, App. B holds Eqs. (11-13), App. C (14-17), App. D
+(18), App. F (19).
+
+All 2D quantities are in pixels of the H x W input image, also for maps predicted at
+H' x W' (``minic3dm.losses.maps``). Every loss returns a scalar averaged over the batch.
+"""
+from minic3dm.losses.appearance import min_k_perceptual_loss, texture_loss
+from minic3dm.losses.maps import map_pixel_centres, resize_mask, sample_at_pixels
+from minic3dm.losses.prior import prior_loss
+from minic3dm.losses.projection import (ProjectionLoss, naive_perspective_reprojection_loss, ray_projection_loss,
+                                        reprojection_loss)
+from minic3dm.losses.regularisers import emb_align_loss, mask_loss, relaxed_mask, sample_sphere
+from minic3dm.losses.weights import TERMS, LossWeights, total_loss
+
+__all__ = [
+    "LossWeights", "ProjectionLoss", "TERMS", "emb_align_loss", "map_pixel_centres", "mask_loss",
+    "min_k_perceptual_loss", "naive_perspective_reprojection_loss", "prior_loss", "ray_projection_loss",
+    "relaxed_mask", "reprojection_loss", "resize_mask", "sample_at_pixels", "sample_sphere", "texture_loss",
+    "total_loss",
+]

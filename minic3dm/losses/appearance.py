@@ -1,0 +1,161 @@
+"""Appearance losses: cross-image min-k perceptual consistency (Eqs. 6-7) and texture (Eq. 13).
+
+Both compare feature maps (a list of ``(B, C_l, H_l, W_l)`` tensors from
+``minic3dm.features``: ``FilterBankFeatures`` for the perceptual loss of App. B Eq. (12),
+``PhotometricFeatures`` for the photometric one, Eq. (11)). Per pixel, the distance is the
+pseudo-Huber norm over a layer's channels, averaged over the layers.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+
+from minic3dm import geometry
+from minic3dm.losses.maps import (check_camera_model, check_eps, check_float, check_intrinsics, check_masks,
+                                  check_rotation, flatten_map, map_pixel_centres, sample_at_pixels)
+
+FeatureExtractor = Callable[[torch.Tensor], list]
+
+
+def _check_features(features, B: int) -> None:
+    if not isinstance(features, (list, tuple)) or not features:
+        raise ValueError("features must be a non-empty list of (B, C, H_l, W_l) tensors")
+    for n, f in enumerate(features):
+        check_float(f, f"features[{n}]", (B, None, None, None), f"(B, C, H_l, W_l) with B = {B}")
+
+
+def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                          masks: torch.Tensor, features: list, K: torch.Tensor, camera_model: str,
+                          k: int = 6, eps: float = 0.1, allowed: torch.Tensor | None = None,
+                          min_depth: float = 1e-3) -> torch.Tensor:
+    """Eqs. (6-7): cross-image perceptual consistency, keeping the k best images per pixel.
+
+    For each reference image i and other image j, each mask pixel y of i is warped into j,
+    Eq. (6): ``y'_ij = pi(R_j B(kappa_i(y)) [1; alpha_j] + t_j)`` -- the landmark comes from
+    i, the shape and pose from j. The features of j sampled (bilinearly) at ``y'_ij`` are
+    compared with those of i at y. Eq. (7): per pixel, the k smallest distances over j are
+    averaged (``k = min(k, number of allowed j)``); then mean over i's mask and over the
+    references that have at least one allowed j. Every image serves as a reference (App. A
+    uses only the first of the batch). Under perspective, depths below ``min_depth`` are
+    clamped so the division stays finite; such warps land far off and lose the selection.
+
+    Args:
+        basis_map: (B, 3, D+1, H', W') basis map of each image.
+        alpha: (B, D); R: (B, 3, 3); t: (B, 3) (the translation solved by Eq. 5 / 16).
+        masks: (B, 1, H, W) bool object masks.
+        features: list of (B, C_l, H_l, W_l) feature maps of the images (any resolution; they
+            are sampled in input-pixel coordinates).
+        K: (B, 3, 3) intrinsics in input pixels; camera_model: "orthographic" or "perspective".
+        k: images kept per pixel (App. A: 6 of a batch of 10).
+        eps: pseudo-Huber threshold on feature differences.
+        allowed: optional (B, B) bool, ``allowed[i, j]`` True when j may be compared with the
+            reference i (e.g. False for the same instance); the diagonal is always excluded.
+
+    Returns:
+        () scalar.
+    """
+    check_eps(eps)
+    check_float(basis_map, "basis_map", (None, 3, None, None, None), "(B, 3, D+1, H', W')")
+    B, _, D1, Hp, Wp = basis_map.shape
+    check_float(alpha, "alpha", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
+    check_rotation(R, B)
+    check_float(t, "t", (B, 3), f"(B, 3) with B = {B}")
+    check_intrinsics(K, B)
+    check_camera_model(camera_model)
+    w = flatten_map(check_masks(masks, B, (Hp, Wp)))[..., 0].to(basis_map.dtype)  # (B, N)
+    _check_features(features, B)
+    if not isinstance(k, int) or k < 1:
+        raise ValueError(f"k must be an int >= 1, got {k!r}")
+    eye = torch.eye(B, dtype=torch.bool, device=basis_map.device)
+    if allowed is None:
+        allowed = torch.ones_like(eye)
+    if not isinstance(allowed, torch.Tensor) or tuple(allowed.shape) != (B, B) or allowed.dtype != torch.bool:
+        raise ValueError(f"allowed must be a bool tensor of shape (B, B) = ({B}, {B})")
+    valid = allowed.to(eye.device) & ~eye  # (B_i, B_j)
+    n_valid = valid.sum(1)
+    if not (n_valid > 0).any():
+        raise ValueError("allowed: no reference image has another image it may be compared with "
+                         "(a batch needs at least two comparable images)")
+
+    N, image_size = Hp * Wp, tuple(masks.shape[-2:])
+    basis = basis_map.permute(0, 3, 4, 1, 2).reshape(B, N, 3, D1)  # (B_i, N, 3, D+1)
+    alpha1 = torch.cat([alpha.new_ones(B, 1), alpha], dim=1)  # (B_j, D+1)
+    X = torch.einsum("incd,jd->jinc", basis, alpha1).reshape(B, B * N, 3)  # landmark of i, shape of j
+    X_cam = X @ R.transpose(1, 2) + t[:, None]  # (B_j, B_i N, 3), pose of j
+    if camera_model == "perspective":
+        X_cam = torch.cat([X_cam[..., :2], X_cam[..., 2:].clamp(min=min_depth)], dim=-1)
+    y_warp = geometry.project(X_cam, K, camera_model)  # (B_j, B_i N, 2)
+    y_ref = map_pixel_centres((Hp, Wp), image_size, basis_map.dtype, basis_map.device).expand(B, -1, -1)
+
+    d = 0
+    for f in features:
+        f_warp = sample_at_pixels(f, y_warp, image_size).unflatten(1, (B, N))  # (B_j, B_i, N, C)
+        f_ref = sample_at_pixels(f, y_ref, image_size)  # (B_i, N, C)
+        d = d + geometry.pseudo_huber(f_warp - f_ref[None], eps)  # (B_j, B_i, N)
+    d = (d / len(features)).transpose(0, 1)  # (B_i, B_j, N)
+
+    d = torch.where(valid[..., None], d, torch.full_like(d, float("inf")))
+    best = d.topk(min(k, B - 1), dim=1, largest=False).values  # (B_i, k_max, N)
+    k_i = n_valid.clamp(max=k)  # (B_i,)
+    kept = torch.arange(best.shape[1], device=d.device)[None] < k_i[:, None]  # (B_i, k_max)
+    per_pixel = torch.where(kept[..., None], best, torch.zeros_like(best)).sum(1)
+    per_pixel = per_pixel / k_i.clamp(min=1)[:, None].to(d.dtype)  # (B_i, N)
+    per_image = (per_pixel * w).sum(1) / w.sum(1)
+    return per_image[n_valid > 0].mean()
+
+
+def _masked_mean(per_pixel: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """(B, H', W') penalties, (B, H', W') float mask -> () mean per mask, then over the batch."""
+    return ((per_pixel * m).sum((1, 2)) / m.sum((1, 2))).mean()
+
+
+def texture_loss(texture_net: Callable, kappa: torch.Tensor, beta: torch.Tensor, images: torch.Tensor,
+                 masks: torch.Tensor, extractor: FeatureExtractor, w_photo: float = 1.0,
+                 w_percep: float = 0.1, eps_photo: float = 0.1, eps_percep: float = 0.1) -> torch.Tensor:
+    """App. B Eq. (13): ``L_tex = w_photo L_photo + w_percep L_percep`` of ``I'(y) = C(kappa(y); beta)``.
+
+    The texture network C renders the albedo at each map pixel from the **detached** canonical
+    map (App. B: no gradient beyond kappa, so texture does not distort geometry; beta and C
+    are trained). The comparison is at map resolution H' x W', with the image area-averaged
+    to it. Photometric term, Eq. (11): pseudo-Huber over RGB, mean over the mask. Perceptual
+    term, Eq. (12): the rendering is pasted into the image's mask (the background stays the
+    image's own, so it adds nothing), both go through ``extractor``, and the per-layer
+    pseudo-Huber distances (layers upsampled to H' x W' if smaller) are averaged over the mask
+    and the layers. A zero weight skips its term.
+
+    Args:
+        texture_net: C, called as ``texture_net(kappa, beta) -> (B, 3, H', W')`` in [0, 1].
+        kappa: (B, 3, H', W') canonical map; beta: (B, D') texture codes.
+        images: (B, 3, H, W) input images; masks: (B, 1, H, W) bool.
+        extractor: images (B, 3, H', W') -> list of feature maps.
+        w_photo, w_percep: App. F: 1 and 0.1. eps_photo, eps_percep: pseudo-Huber thresholds.
+
+    Returns:
+        () scalar.
+    """
+    check_float(kappa, "kappa", (None, 3, None, None), "(B, 3, H', W')")
+    B, _, Hp, Wp = kappa.shape
+    check_float(images, "images", (B, 3, None, None), f"(B, 3, H, W) with B = {B}")
+    m = check_masks(masks, B, (Hp, Wp))  # (B, 1, H', W')
+    check_eps(eps_photo, "eps_photo")
+    check_eps(eps_percep, "eps_percep")
+    if not (w_photo >= 0 and w_percep >= 0):
+        raise ValueError(f"w_photo and w_percep must be >= 0, got {w_photo!r}, {w_percep!r}")
+    rendered = texture_net(kappa.detach(), beta)  # (B, 3, H', W')
+    target = F.interpolate(images, size=(Hp, Wp), mode="area")
+    mf = m[:, 0].to(rendered.dtype)
+    loss = rendered.new_zeros(())
+    if w_photo:
+        loss = loss + w_photo * _masked_mean(geometry.pseudo_huber(rendered - target, eps_photo, dim=1), mf)
+    if w_percep:
+        composite = torch.where(m, rendered, target)
+        percep = []
+        for f_rendered, f_image in zip(extractor(composite), extractor(target)):
+            diff = f_rendered - f_image  # (B, C_l, H_l, W_l)
+            if diff.shape[-2:] != (Hp, Wp):  # Eq. (12)'s upsample()
+                diff = F.interpolate(diff, size=(Hp, Wp), mode="bilinear", align_corners=False)
+            percep.append(_masked_mean(geometry.pseudo_huber(diff, eps_percep, dim=1), mf))
+        loss = loss + w_percep * sum(percep) / len(percep)
+    return loss

@@ -1,0 +1,83 @@
+"""The NR-SFM prior (Eq. 4): anchor B, alpha and R to the C3DPO teacher at the keypoints.
+
+The teacher (``minic3dm.nrsfm``) gives, per training image, a basis ``B*`` at each of the K
+keypoints, shape codes ``alpha*`` and a rotation ``R*``. C3DM's basis network evaluated at
+the keypoint pixels must reproduce ``B*`` there; its global heads must reproduce ``alpha*``
+and ``R*``. The teacher basis is shared by all images; pass it expanded to the batch
+(``basis_star.expand(B, -1, -1, -1)`` costs no copy).
+"""
+from __future__ import annotations
+
+import torch
+
+from minic3dm.geometry import pseudo_huber, rotation_distance
+from minic3dm.losses.maps import check_eps, check_float, check_rotation, sample_at_pixels
+
+
+def _check_keypoints(keypoints, visibility, B: int, image_size: tuple[int, int]) -> int:
+    """Validates keypoints (B, K, 2) and visibility (B, K) bool; returns K."""
+    if not isinstance(keypoints, torch.Tensor) or keypoints.dim() != 3 or keypoints.shape[0] != B \
+            or keypoints.shape[2] != 2 or not keypoints.is_floating_point():
+        got = tuple(keypoints.shape) if isinstance(keypoints, torch.Tensor) else type(keypoints).__name__
+        raise ValueError(f"keypoints must be a float tensor of shape (B, K, 2) with B = {B}, got {got}")
+    K = keypoints.shape[1]
+    if not isinstance(visibility, torch.Tensor) or tuple(visibility.shape) != (B, K) \
+            or visibility.dtype != torch.bool:
+        got = tuple(visibility.shape) if isinstance(visibility, torch.Tensor) else type(visibility).__name__
+        raise ValueError(f"visibility must be a bool tensor of shape (B, K) = ({B}, {K}), got {got}")
+    H, W = image_size
+    x, y = keypoints[..., 0], keypoints[..., 1]
+    inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)  # False for NaN too
+    if (visibility & ~inside).any():
+        raise ValueError(f"keypoints: every visible keypoint must lie inside the image "
+                         f"(0 <= x < {W}, 0 <= y < {H}); {(visibility & ~inside).sum().item()} do not")
+    return K
+
+
+def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
+               keypoints: torch.Tensor, visibility: torch.Tensor, basis_star: torch.Tensor,
+               alpha_star: torch.Tensor, R_star: torch.Tensor, image_size: tuple[int, int],
+               w_alpha: float = 1.0, w_R: float = 1.0, eps: float = 0.1) -> torch.Tensor:
+    """Eq. (4): ``L_pr = 1/|V*| sum_{k in V*} ||B(Phi(y_k)) - B*_k||_eps
+    + w_alpha ||alpha - alpha*||_eps + w_R d_eps(R, R*)``.
+
+    ``B(Phi(y_k))`` is the basis map sampled bilinearly at keypoint pixel ``y_k``; the
+    pseudo-Huber norm is over all ``3 (D+1)`` entries of the basis (Frobenius). ``d_eps`` is
+    App. D Eq. (18), ``(3 - tr(R^T R*)) / 2``. Images without visible keypoints contribute
+    only their alpha and R terms.
+
+    Args:
+        basis_map: (B, 3, D+1, H', W') predicted basis map (column 0: mean shape).
+        alpha: (B, D) predicted shape codes; R: (B, 3, 3) predicted rotations.
+        keypoints: (B, K, 2) keypoint pixels (x, y) in the H x W input image; entries of
+            invisible keypoints are ignored (may be anything, NaN included).
+        visibility: (B, K) bool, the teacher's visible set V*.
+        basis_star: (B, K, 3, D+1) teacher basis at the keypoints, same layout as basis_map.
+        alpha_star: (B, D) and R_star: (B, 3, 3), the teacher's codes and rotations.
+        image_size: (H, W) of the input image.
+        w_alpha, w_R: weights of the alpha and rotation terms (App. F: 1 and 1 or 10).
+        eps: pseudo-Huber threshold of the basis and alpha terms (canonical units).
+
+    Returns:
+        () scalar, mean over the batch.
+    """
+    check_eps(eps)
+    check_float(basis_map, "basis_map", (None, 3, None, None, None), "(B, 3, D+1, H', W')")
+    B, _, D1, Hp, Wp = basis_map.shape
+    check_float(alpha, "alpha", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
+    check_float(alpha_star, "alpha_star", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
+    check_rotation(R, B)
+    check_rotation(R_star, B, "R_star")
+    K = _check_keypoints(keypoints, visibility, B, image_size)
+    check_float(basis_star, "basis_star", (B, K, 3, D1), f"(B, K, 3, D+1) = ({B}, {K}, 3, {D1})")
+
+    y = torch.where(visibility[..., None], keypoints, torch.zeros_like(keypoints))  # no NaN into grid_sample
+    basis_k = sample_at_pixels(basis_map.flatten(1, 2), y, image_size).unflatten(-1, (3, D1))  # (B, K, 3, D+1)
+    per_kp = pseudo_huber((basis_k - basis_star).flatten(2), eps)  # (B, K)
+    v = visibility.to(per_kp.dtype)
+    loss = ((per_kp * v).sum(1) / v.sum(1).clamp(min=1)).mean()
+    if w_alpha:
+        loss = loss + w_alpha * pseudo_huber(alpha - alpha_star, eps).mean()
+    if w_R:
+        loss = loss + w_R * rotation_distance(R, R_star).mean()
+    return loss

@@ -1,0 +1,127 @@
+"""Projection self-consistency (Eq. 5) and its perspective forms (App. C, Eqs. 15-16).
+
+Eq. (2) says a pixel's 3D point, posed by (R, t) and projected, must land back on the
+pixel. The losses here compare, for every mask pixel y (the centre of a map pixel, in input
+pixels), the prediction ``X(y) = B(kappa(y)) [1; alpha]`` posed as ``R X + t`` with y.
+
+The translation t is not regressed: it is solved in closed form from the posed points and
+the pixels (``geometry.orthographic_translation`` / ``geometry.perspective_translation``)
+and the gradient flows through the solve into X and R (Sec. 3.2). Both losses return the
+solved t so that other losses (Eqs. 6, 9) reuse the same translation.
+
+Averaging: pseudo-Huber per pixel, mean over the mask pixels of each image, mean over the
+batch (each image counts the same whatever its mask area; Eq. 5 writes a sum).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from minic3dm import geometry
+from minic3dm.losses.maps import (check_eps, check_float, check_intrinsics, check_masks, check_rotation,
+                                  flatten_map, map_pixel_centres)
+
+
+class ProjectionLoss(NamedTuple):
+    """A projection loss and the translation it solved for.
+
+    Attributes:
+        loss: () scalar, mean over the batch.
+        t: (B, 3) translation, differentiable w.r.t. the points and R.
+    """
+
+    loss: torch.Tensor
+    t: torch.Tensor
+
+
+def _pose_inputs(X, R, masks, K):
+    """Validates and flattens: X_rot (B, N, 3), pixel centres y (B, N, 2), mask weights (B, N)."""
+    check_float(X, "X", (None, 3, None, None), "(B, 3, H', W')")
+    B, _, Hp, Wp = X.shape
+    check_rotation(R, B)
+    check_intrinsics(K, B)
+    w = flatten_map(check_masks(masks, B, (Hp, Wp)))[..., 0].to(X.dtype)  # (B, N)
+    y = map_pixel_centres((Hp, Wp), masks.shape[-2:], X.dtype, X.device).expand(B, -1, -1)
+    X_rot = flatten_map(X) @ R.transpose(1, 2)  # (B, N, 3)
+    return X_rot, y, w
+
+
+def _masked_mean(per_pixel: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(B, N) penalties, (B, N) mask weights -> () mean over each mask, then over the batch."""
+    return ((per_pixel * w).sum(1) / w.sum(1)).mean()
+
+
+def reprojection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: torch.Tensor,
+                      eps: float = 1.0) -> ProjectionLoss:
+    """Eq. (5), orthographic camera: ``min_t sum_y || pi(R X(y) + t) - y ||_eps``, in pixels.
+
+    The min over t is taken in least squares (the orthographic t of App. C, "Camera models":
+    centring the 2D data), which is the pseudo-Huber minimiser when residuals are small
+    against eps. Residuals are in input pixels, hence App. F's small weight 0.01.
+
+    Args:
+        X: (B, 3, H', W') per-pixel points in the viewpoint-free frame (Eq. 1).
+        R: (B, 3, 3) predicted rotations.
+        masks: (B, 1, H, W) bool object masks of the input images.
+        K: (B, 3, 3) intrinsics in input pixels (orthographic: ``y = K[:2,:2] X[:2] + K[:2,2]``).
+        eps: pseudo-Huber threshold, in pixels.
+
+    Returns:
+        ProjectionLoss(loss (), t (B, 3) with t_z = 0).
+    """
+    check_eps(eps)
+    X_rot, y, w = _pose_inputs(X, R, masks, K)
+    t = geometry.orthographic_translation(X_rot, geometry.unproject_orthographic(y, K), w)
+    y_hat = geometry.project_orthographic(X_rot + t[:, None], K)  # (B, N, 2)
+    return ProjectionLoss(_masked_mean(geometry.pseudo_huber(y_hat - y, eps), w), t)
+
+
+def ray_projection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: torch.Tensor,
+                        eps: float = 0.05) -> ProjectionLoss:
+    """App. C Eq. (16), perspective camera: ``sum_y || X_c(y) - (r(y)^T X_c(y)) r(y) ||_eps``.
+
+    ``X_c = R X + t`` and ``r(y)`` is the unit ray through pixel y. The distance to the ray
+    has no division by depth, so its gradient stays bounded (unlike Eq. 15). t is the
+    closed-form minimiser of the squared ray distance, App. C Eq. (17).
+
+    Args:
+        X: (B, 3, H', W') per-pixel points in the viewpoint-free frame (Eq. 1).
+        R: (B, 3, 3) predicted rotations.
+        masks: (B, 1, H, W) bool object masks of the input images.
+        K: (B, 3, 3) perspective intrinsics in input pixels.
+        eps: pseudo-Huber threshold, in canonical units.
+
+    Returns:
+        ProjectionLoss(loss (), t (B, 3)).
+    """
+    check_eps(eps)
+    X_rot, y, w = _pose_inputs(X, R, masks, K)
+    rays = geometry.pixel_rays(y, K)  # (B, N, 3)
+    t = geometry.perspective_translation(X_rot, rays, w)
+    residual = geometry.ray_distance(X_rot + t[:, None], rays)
+    return ProjectionLoss(_masked_mean(geometry.pseudo_huber(residual, eps), w), t)
+
+
+def naive_perspective_reprojection_loss(X: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                                        masks: torch.Tensor, K: torch.Tensor,
+                                        eps: float = 1.0) -> torch.Tensor:
+    """App. C Eq. (15): ``sum_y || pi(R X(y) + t) - y ||_eps`` with the perspective pi.
+
+    Kept for comparison only: the division by depth in pi makes the gradient blow up as
+    points approach the camera plane (z -> 0), which is why C3DM uses Eq. (16) instead.
+
+    Args:
+        X: (B, 3, H', W') per-pixel points in the viewpoint-free frame (Eq. 1).
+        R: (B, 3, 3) rotations; t: (B, 3) translations (e.g. from ``ray_projection_loss``).
+        masks: (B, 1, H, W) bool object masks; K: (B, 3, 3) perspective intrinsics.
+        eps: pseudo-Huber threshold, in pixels.
+
+    Returns:
+        () scalar, mean over mask pixels and batch.
+    """
+    check_eps(eps)
+    X_rot, y, w = _pose_inputs(X, R, masks, K)
+    check_float(t, "t", (X.shape[0], 3), f"(B, 3) with B = {X.shape[0]}")
+    y_hat = geometry.project_perspective(X_rot + t[:, None], K)
+    return _masked_mean(geometry.pseudo_huber(y_hat - y, eps), w)

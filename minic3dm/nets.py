@@ -1,0 +1,260 @@
+"""The networks of C3DM (Sec. 3.1 "Implementation via neural networks", App. A), CPU-sized.
+
+Five small modules, composed by ``minic3dm.model``:
+
+- ``Backbone``: a conv net trained from scratch on image + mask. Its hypercolumn fuses four
+  stages with Conv-Upsample blocks summed at the resolution of the first stage (App. A).
+- ``CanonicalMapHead`` = Phi: fused features -> per-pixel ``kappa`` on the unit sphere S^2.
+- ``GlobalHeads``: pooled features -> shape code ``alpha`` (D), texture code ``beta`` (D'),
+  rotation ``R`` via the 6D representation of Zhou et al. (2019).
+- ``BasisMLP`` = B(kappa): per-point MLP giving the mean shape and D basis vectors, so that
+  Eq. (1) reads ``X = B(kappa)[..., 0] + B(kappa)[..., 1:] @ alpha``.
+- ``TextureMLP`` = C(kappa, beta): the same kind of MLP giving the albedo, Eq. (3).
+
+Resolution: for an H x W input the maps (``kappa``, the basis map, points, depth) have
+H' = H/2 and W' = W/2, the resolution of the first stage (App. A's "first auxiliary branch").
+Half resolution makes the per-pixel MLP B four times cheaper than full resolution while a
+64 x 64 image still gives 1024 map pixels. Map pixel ``[i', j']`` covers input pixels
+``[2i', 2i'+2) x [2j', 2j'+2)``; its centre is ``(2j' + 1, 2i' + 1)`` in input pixels.
+
+Normalisation: GroupNorm in the conv net (no batch statistics, so train and eval modes
+compute the same function) and parameter-free L2 normalisation in the MLPs (App. A).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from minic3dm.geometry import matrix_to_rotation_6d, rotation_6d_to_matrix
+
+
+def _conv_block(c_in: int, c_out: int, stride: int = 1, groups: int = 8) -> nn.Sequential:
+    """3x3 conv -> GroupNorm -> ReLU."""
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
+        nn.GroupNorm(min(groups, c_out), c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+def check_images_masks(images: torch.Tensor, masks: torch.Tensor) -> None:
+    """Raises ValueError unless images (B, 3, H, W) float and masks (B, 1, H, W) bool agree."""
+    if not isinstance(images, torch.Tensor) or images.dim() != 4 or images.shape[1] != 3:
+        got = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
+        raise ValueError(f"images must have shape (B, 3, H, W), got {got}")
+    if not images.is_floating_point() or not torch.isfinite(images).all():
+        raise ValueError("images must be a finite floating-point tensor")
+    B, _, H, W = images.shape
+    if not isinstance(masks, torch.Tensor) or tuple(masks.shape) != (B, 1, H, W):
+        got = tuple(masks.shape) if isinstance(masks, torch.Tensor) else type(masks).__name__
+        raise ValueError(f"masks must have shape (B, 1, H, W) = ({B}, 1, {H}, {W}), got {got}")
+    if masks.dtype != torch.bool:
+        raise ValueError(f"masks must be a bool tensor, got {masks.dtype}")
+
+
+class Backbone(nn.Module):
+    """Conv trunk with hypercolumn fusion (App. A, Conv-Upsample blocks summed).
+
+    Four stages of two 3x3 convs each, the first strided, give resolutions H/2, H/4, H/8,
+    H/16. Each stage feeds a Conv-Upsample block (3x3 conv, GroupNorm, ReLU, bilinear
+    upsampling to H/2); their sum is the fused map. The pooled vector is the spatial mean of
+    the last stage. The input is the masked image (background set to 0) and the mask.
+
+    Args:
+        widths: channels of the four stages.
+        fused_channels: channels Cf of the fused map.
+    """
+
+    def __init__(self, widths: tuple[int, ...] = (32, 64, 96, 128), fused_channels: int = 64):
+        super().__init__()
+        self.stages = nn.ModuleList()
+        c_in = 4
+        for c in widths:
+            self.stages.append(nn.Sequential(_conv_block(c_in, c, stride=2), _conv_block(c, c)))
+            c_in = c
+        self.lateral = nn.ModuleList(_conv_block(c, fused_channels) for c in widths)
+        self.fused_channels = fused_channels
+        self.pooled_channels = widths[-1]
+
+    def forward(self, images: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Args: images (B, 3, H, W) in [0, 1]; masks (B, 1, H, W) bool; H, W divisible by 16.
+
+        Returns:
+            fused (B, Cf, H/2, W/2) and pooled (B, widths[-1]).
+        """
+        check_images_masks(images, masks)
+        H, W = images.shape[-2:]
+        if H % 16 or W % 16:
+            raise ValueError(f"images height and width must be divisible by 16, got {H} x {W}")
+        m = masks.to(images.dtype)
+        h = torch.cat([images * m, m], dim=1)  # (B, 4, H, W)
+        size = (H // 2, W // 2)
+        fused = 0
+        for stage, lateral in zip(self.stages, self.lateral):
+            h = stage(h)
+            fused = fused + F.interpolate(lateral(h), size=size, mode="bilinear", align_corners=False)
+        return fused, h.mean(dim=(2, 3))
+
+
+class CanonicalMapHead(nn.Module):
+    """Phi (Sec. 3.1): fused features -> canonical map ``kappa``, unit norm per pixel."""
+
+    def __init__(self, in_channels: int = 64, hidden: int = 64):
+        super().__init__()
+        self.net = nn.Sequential(_conv_block(in_channels, hidden), nn.Conv2d(hidden, 3, 1))
+
+    def forward(self, fused: torch.Tensor) -> torch.Tensor:
+        """(B, Cf, H', W') -> kappa (B, 3, H', W') with |kappa| = 1 at every pixel."""
+        return F.normalize(self.net(fused), dim=1, eps=1e-8)
+
+
+class GlobalHeads(nn.Module):
+    """alpha(I), beta(I) and R(I) (Sec. 3.1) from the pooled backbone vector.
+
+    Initialised so the first predictions are sane: ``alpha = 0`` (the mean shape), ``beta``
+    small, and ``R`` close to the identity (6D output = identity's 6D + small noise), so the
+    first reprojections are neither degenerate nor wild.
+
+    Args:
+        in_features: size of the pooled vector.
+        D: number of shape basis vectors (alpha's size).
+        D_beta: texture code size D'.
+        hidden: width of the shared hidden layer.
+    """
+
+    def __init__(self, in_features: int = 128, D: int = 10, D_beta: int = 16, hidden: int = 128):
+        super().__init__()
+        self.trunk = nn.Sequential(nn.Linear(in_features, hidden), nn.ReLU(inplace=True))
+        self.alpha = nn.Linear(hidden, D)
+        self.beta = nn.Linear(hidden, D_beta)
+        self.rotation = nn.Linear(hidden, 6)
+        with torch.no_grad():
+            self.alpha.weight.zero_()
+            self.alpha.bias.zero_()
+            self.beta.weight.mul_(0.1)
+            self.rotation.weight.mul_(0.01)
+            self.rotation.bias.copy_(matrix_to_rotation_6d(torch.eye(3)))
+
+    def forward(self, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, F) -> alpha (B, D), beta (B, D'), R (B, 3, 3) with det +1."""
+        h = self.trunk(pooled)
+        return self.alpha(h), self.beta(h), rotation_6d_to_matrix(self.rotation(h))
+
+
+def l2_normalise(h: torch.Tensor) -> torch.Tensor:
+    """App. A's parameter-free "LayerNorm": L2 normalisation across channels (last dim).
+
+    Scaled by sqrt(C) so activations keep unit RMS whatever the width (a constant, not a
+    learned parameter).
+    """
+    return F.normalize(h, dim=-1, eps=1e-8) * h.shape[-1] ** 0.5
+
+
+class _ResidualBlock(nn.Module):
+    """h + FC(ReLU(norm(FC(ReLU(norm(h))))))  (App. A, lower-right inset of Fig. 6)."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.fc1 = nn.Linear(width, width)
+        self.fc2 = nn.Linear(width, width)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return h + self.fc2(F.relu(l2_normalise(self.fc1(F.relu(l2_normalise(h))))))
+
+
+class PointMLP(nn.Module):
+    """FC -> 3 residual blocks -> FC, applied to the last dimension (C3DPO-style, App. A)."""
+
+    def __init__(self, in_features: int, out_features: int, hidden: int = 128, blocks: int = 3):
+        super().__init__()
+        self.fc_in = nn.Linear(in_features, hidden)
+        self.blocks = nn.Sequential(*[_ResidualBlock(hidden) for _ in range(blocks)])
+        self.fc_out = nn.Linear(hidden, out_features)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., in_features) -> (..., out_features)."""
+        return self.fc_out(F.relu(l2_normalise(self.blocks(self.fc_in(x)))))
+
+
+def _check_kappa(kappa: torch.Tensor) -> None:
+    if not isinstance(kappa, torch.Tensor) or kappa.dim() < 2:
+        got = tuple(kappa.shape) if isinstance(kappa, torch.Tensor) else type(kappa).__name__
+        raise ValueError(f"kappa must have shape (B, 3, H', W') or (..., N, 3), got {got}")
+    channels = kappa.shape[1] if kappa.dim() == 4 else kappa.shape[-1]
+    if channels != 3 or not kappa.is_floating_point():
+        raise ValueError(f"kappa must be a float map (B, 3, H', W') or points (..., N, 3), got "
+                         f"{tuple(kappa.shape)} {kappa.dtype}")
+
+
+class BasisMLP(nn.Module):
+    """B(kappa) (Sec. 3.1, Eq. 1): per-point mean shape and D basis vectors.
+
+    The output ``(..., 3, D+1)`` holds the mean shape in column 0 and the basis vectors in
+    columns 1..D, so ``X = B @ [1; alpha]`` (the C3DPO teacher's ``(D+1, K, 3)`` basis
+    transposed). A 4-D input is a map ``(B, 3, H', W')`` and gives ``(B, 3, D+1, H', W')``;
+    any other input is a point set ``(..., N, 3)`` and gives ``(..., N, 3, D+1)``.
+    """
+
+    def __init__(self, D: int = 10, hidden: int = 128):
+        super().__init__()
+        self.D = D
+        self.mlp = PointMLP(3, 3 * (D + 1), hidden)
+
+    def forward(self, kappa: torch.Tensor) -> torch.Tensor:
+        _check_kappa(kappa)
+        if kappa.dim() == 4:
+            out = self.mlp(kappa.permute(0, 2, 3, 1))  # (B, H', W', 3(D+1))
+            B, Hp, Wp, _ = out.shape
+            return out.reshape(B, Hp, Wp, 3, self.D + 1).permute(0, 3, 4, 1, 2)
+        return self.mlp(kappa).unflatten(-1, (3, self.D + 1))
+
+
+class TextureMLP(nn.Module):
+    """C(kappa, beta) (Sec. 3.1, Eq. 3): the albedo of landmark kappa for texture code beta.
+
+    Input per point: ``concat(kappa, beta)``; output RGB in [0, 1] (sigmoid). A 4-D kappa is
+    a map ``(B, 3, H', W')`` -> ``(B, 3, H', W')``; otherwise points ``(B, N, 3)`` ->
+    ``(B, N, 3)``. ``beta`` is ``(B, D')`` in both cases.
+    """
+
+    def __init__(self, D_beta: int = 16, hidden: int = 128):
+        super().__init__()
+        self.D_beta = D_beta
+        self.mlp = PointMLP(3 + D_beta, 3, hidden)
+
+    def forward(self, kappa: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+        _check_kappa(kappa)
+        is_map = kappa.dim() == 4
+        if not is_map and kappa.dim() != 3:
+            raise ValueError(f"kappa points must have shape (B, N, 3), got {tuple(kappa.shape)}")
+        if not isinstance(beta, torch.Tensor) or tuple(beta.shape) != (kappa.shape[0], self.D_beta):
+            got = tuple(beta.shape) if isinstance(beta, torch.Tensor) else type(beta).__name__
+            raise ValueError(f"beta must have shape (B, D') = ({kappa.shape[0]}, {self.D_beta}), got {got}")
+        points = kappa.permute(0, 2, 3, 1) if is_map else kappa  # (B, H', W', 3) or (B, N, 3)
+        beta_b = beta.view((beta.shape[0],) + (1,) * (points.dim() - 2) + (self.D_beta,))
+        rgb = torch.sigmoid(self.mlp(torch.cat([points, beta_b.expand(points.shape[:-1] + (-1,))], -1)))
+        return rgb.permute(0, 3, 1, 2) if is_map else rgb
+
+
+def deform(basis: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """Eq. (1): ``X = B(kappa) [1; alpha]``, the mean shape plus the weighted basis vectors.
+
+    Args:
+        basis: a basis map (B, 3, D+1, H', W') or per-point bases (B, N, 3, D+1).
+        alpha: (B, D) shape codes.
+
+    Returns:
+        points X, (B, 3, H', W') or (B, N, 3), in the viewpoint-free canonical frame.
+    """
+    if not isinstance(basis, torch.Tensor) or basis.dim() not in (4, 5):
+        got = tuple(basis.shape) if isinstance(basis, torch.Tensor) else type(basis).__name__
+        raise ValueError(f"basis must have shape (B, 3, D+1, H', W') or (B, N, 3, D+1), got {got}")
+    is_map = basis.dim() == 5
+    D1 = basis.shape[2] if is_map else basis.shape[3]
+    if not isinstance(alpha, torch.Tensor) or tuple(alpha.shape) != (basis.shape[0], D1 - 1):
+        got = tuple(alpha.shape) if isinstance(alpha, torch.Tensor) else type(alpha).__name__
+        raise ValueError(f"alpha must have shape (B, D) = ({basis.shape[0]}, {D1 - 1}), got {got}")
+    if is_map:
+        return basis[:, :, 0] + torch.einsum("bcdhw,bd->bchw", basis[:, :, 1:], alpha)
+    return basis[..., 0] + torch.einsum("bncd,bd->bnc", basis[..., 1:], alpha)
