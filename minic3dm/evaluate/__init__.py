@@ -1,0 +1,42 @@
+"""Metrics of Sec. 4 ("Benchmarks", Sec. 4.1) and two of our own for the canonical map.
+
+| function | measures | units | paper |
+|---|---|---|---|
+| ``chamfer(a, b)`` | symmetric Chamfer distance of clouds as given | input units | Eq. (10) |
+| ``d_pcl(pred, gt)`` | Chamfer after variance matching + multi-start rigid ICP | gt units | Sec. 4 |
+| ``align_for_pcl(pred, gt)`` | the aligned prediction that ``d_pcl`` scores | gt units | Sec. 4 |
+| ``fscore``, ``fscore_curve`` | F-score of aligned clouds at distance thresholds | [0, 1] | Fig. 3 |
+| ``d_depth(pred, gt, mask)`` | mean abs depth error after mean/std matching in the mask | gt units | Sec. 4 |
+| ``pck(pred_kp, gt_kp, vis)`` | fraction of keypoints within 0.1 x object size | [0, 1] | Sec. 4.1 |
+| ``canonical_map_error`` | mean kappa angle after the best orthogonal alignment | degrees | ours |
+| ``fit_kappa_alignment`` | that alignment, fitted once on training images | (3, 3) | ours |
+| ``dense_correspondence_accuracy`` | kappa nearest-neighbour matches within a threshold | [0, 1] | ours |
+
+The F-score is that of Tatarchenko et al. (2019).
+
+Who normalises what:
+- Ground-truth clouds: the benchmark samples them on the ground-truth mesh
+  (``sample_mesh_points``) and normalises them (``normalise_gt_points``: zero mean, unit
+  variance per axis, App. E) BEFORE calling ``d_pcl``; ``d_pcl`` only centres them.
+- Predicted clouds: ``d_pcl`` centres them and matches their total variance to the ground
+  truth's, then aligns them rigidly (no reflection, no further scale).
+- ``chamfer``, ``fscore`` and ``fscore_curve`` compare clouds as given (pass
+  ``align_for_pcl(pred, gt)`` as the prediction).
+- Depth: ``d_depth`` normalises the prediction to the ground truth's mean and standard
+  deviation inside the mask; the ground truth is untouched.
+
+Inputs may be numpy arrays or torch tensors (any device); every metric computes in float64
+numpy and returns Python floats (or numpy arrays, where documented). Invalid inputs raise
+ValueError naming the argument.
+"""
+from .alignment import ICPSettings, align_for_pcl, d_pcl
+from .canonical import canonical_map_error, dense_correspondence_accuracy, fit_kappa_alignment
+from .depth import d_depth
+from .keypoints import pck
+from .pointclouds import chamfer, fscore, fscore_curve, normalise_gt_points, sample_mesh_points
+
+__all__ = [
+    "ICPSettings", "align_for_pcl", "canonical_map_error", "chamfer", "d_depth", "d_pcl",
+    "dense_correspondence_accuracy", "fit_kappa_alignment", "fscore", "fscore_curve",
+    "normalise_gt_points", "pck", "sample_mesh_points",
+]
