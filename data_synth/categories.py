@@ -52,9 +52,11 @@ def sphere_mesh() -> tuple[torch.Tensor, torch.Tensor]:
 def axis_angle_rotate(points: torch.Tensor, axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rodrigues' formula: rotates (..., 3) points about a unit (3,) axis by (...,) angles."""
     cos, sin = torch.cos(angle)[..., None], torch.sin(angle)[..., None]
-    axis = axis.to(points).expand_as(points)
-    return (points * cos + torch.linalg.cross(axis, points, dim=-1) * sin
-            + axis * (points * axis).sum(-1, keepdim=True) * (1.0 - cos))
+    axis = axis.to(points)
+    a_x, a_y, a_z = axis.tolist()
+    # axis x p = p @ skew.T: one small matmul instead of a broadcast cross product
+    skew = points.new_tensor([[0.0, -a_z, a_y], [a_z, 0.0, -a_x], [-a_y, a_x, 0.0]])
+    return points * cos + (points @ skew.T) * sin + (points @ axis)[..., None] * axis * (1.0 - cos)
 
 
 @dataclass(frozen=True)
@@ -138,6 +140,7 @@ class Category:
             raise ValueError(f"alpha_per_image must have {len(self.alpha_std)} entries.")
         self._weights = torch.stack([p.weight(kappa) for p in self.parts]) if self.parts \
             else torch.zeros(0, kappa.shape[0], dtype=torch.float64)  # (P, V)
+        self._moving = [torch.nonzero(w, as_tuple=True)[0] for w in self._weights]  # (V_p,) each
         self._pivots = [(torch.tensor(p.pivot, dtype=torch.float64) - self._centre) / self._scale
                         for p in self.parts]
         self._axes = [normalize(torch.tensor(p.axis, dtype=torch.float64)) for p in self.parts]
@@ -187,8 +190,10 @@ class Category:
         B = max(alpha.shape[0], pose.shape[0])
         X = self._X0 + torch.einsum("bd,vdc->bvc", alpha.expand(B, -1), self._D)  # (B, V, 3)
         for p in range(self.n_pose):
-            angle = pose.expand(B, -1)[:, p:p + 1] * self._weights[p]  # (B, V)
-            X = self._pivots[p] + axis_angle_rotate(X - self._pivots[p], self._axes[p], angle)
+            moving = self._moving[p]  # only the part's region rotates: elsewhere the angle is 0
+            angle = pose.expand(B, -1)[:, p:p + 1] * self._weights[p, moving]  # (B, V_p)
+            X[:, moving] = self._pivots[p] + axis_angle_rotate(X[:, moving] - self._pivots[p], self._axes[p],
+                                                               angle)
         X = X.float()
         return X if batched else X[0]
 

@@ -37,8 +37,8 @@ def background(image_size: int) -> torch.Tensor:
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """(B, V, 3) area-weighted unit vertex normals of outward-oriented meshes."""
-    corners = vertices[:, faces]  # (B, F, 3, 3)
-    n = torch.linalg.cross(corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0], dim=-1)
+    v0, v1, v2 = (vertices.index_select(1, faces[:, k]) for k in range(3))  # (B, F, 3) corners
+    n = torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)
     out = torch.zeros_like(vertices)
     for k in range(3):
         out.index_add_(1, faces[:, k], n)
@@ -72,12 +72,11 @@ def keypoint_visibility(keypoints: torch.Tensor, keypoints_3d: torch.Tensor, ver
     near_mask = torch.nn.functional.max_pool2d(mask[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
     i, j = y.floor().long().clamp(0, H - 1), x.floor().long().clamp(0, W - 1)
     inside &= near_mask[torch.arange(B, device=mask.device)[:, None], i, j]
-    corners = project(vertices, K, model)[:, faces]  # (B, F, 3, 2)
-    lo, hi = corners.min(-2).values - 1e-3, corners.max(-2).values + 1e-3  # (B, F, 2) face boxes
-    b, k, f = torch.nonzero((x[..., None] >= lo[:, None, :, 0]) & (x[..., None] <= hi[:, None, :, 0]),
-                            as_tuple=True)  # (B, K, F) -> pairs whose x-range fits
-    in_y = (y[b, k] >= lo[b, f, 1]) & (y[b, k] <= hi[b, f, 1])
-    b, k, f = b[in_y], k[in_y], f[in_y]
+    pixels = project(vertices, K, model)  # (B, V, 2)
+    a, b, c = (pixels.index_select(1, faces[:, i]) for i in range(3))  # (B, F, 2) face corners
+    lo = torch.minimum(torch.minimum(a, b), c) - 1e-3  # (B, F, 2) face boxes
+    hi = torch.maximum(torch.maximum(a, b), c) + 1e-3
+    b, k, f = _box_pairs(x, y, lo, hi, inside, W)
     X = keypoints_3d[b, k]  # (N, 3): each ray reaches its keypoint at parameter 1
     along_z = torch.tensor([0.0, 0.0, 1.0], dtype=X.dtype, device=X.device)
     origin, ray = (torch.zeros_like(X), X) if model == "perspective" else (X * (1 - along_z), X * along_z)
@@ -87,6 +86,69 @@ def keypoint_visibility(keypoints: torch.Tensor, keypoints_3d: torch.Tensor, ver
     focal = float(K[0, 0])
     footprint = (z if model == "perspective" else torch.ones_like(z)) / focal  # units per pixel
     return inside & (first * z >= z - VISIBILITY_TOLERANCE_PX * footprint)
+
+
+CELL_PX = 4.0
+"""Cell size of the screen grid that ``_box_pairs`` sorts faces into."""
+
+
+def _box_pairs(x: torch.Tensor, y: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+               wanted: torch.Tensor, image_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All (image, keypoint, face) triples with the keypoint inside the face's box.
+
+    Testing every pair costs B x K x F comparisons, and few pass. Instead the screen is cut
+    into square cells of ``CELL_PX`` and each face whose box fits in a cell goes to the cell of
+    its top-left corner ``lo``. A box at most one cell wide and high that holds the keypoint has
+    ``lo`` within one cell to the left of and above it: its cell is one of the 2 x 2 (3 x 3
+    with the rounding margin) cells ending at the keypoint's own, which form short runs of
+    consecutive cells in each row. Sorting faces by cell makes each run a contiguous slice.
+    The few larger boxes are paired with every keypoint. All candidates then get the exact
+    box test, so the triples are exactly those of the full test (in another order).
+
+    Args:
+        x, y: (B, K) keypoint pixels; lo, hi: (B, F, 2) box corners;
+        wanted: (B, K) bool, the keypoints to pair (the others get no triples);
+        image_size: W = H.
+
+    Returns:
+        (N,) image, keypoint and face indices.
+    """
+    (B, F), K, device = lo.shape[:2], x.shape[1], x.device
+    side = int(-(-image_size // CELL_PX)) + 2  # cells per row: one more on each side for the margins
+    per_image = side * side + 1  # the last one holds the large boxes and is never a candidate
+
+    def cell_of(v):  # grid row / column of a coordinate, the outside clamped to the border cells
+        return ((v / CELL_PX).floor().clamp(-1, side - 2) + 1).long()
+
+    small = ((hi - lo) <= CELL_PX).all(-1)  # (B, F)
+    cell = torch.where(small, cell_of(lo[..., 1]) * side + cell_of(lo[..., 0]), per_image - 1)
+    cell = (cell + per_image * torch.arange(B, device=device)[:, None]).view(-1)  # (B F,) global cell
+    order = cell.sort(stable=True).indices  # flat face ids b F + f, grouped by cell
+    end = torch.bincount(cell, minlength=B * per_image).cumsum(0)  # cell c is order[end[c-1]:end[c]]
+    begin = end - torch.bincount(cell, minlength=B * per_image)
+
+    # per keypoint and candidate row: the run of cells from column c0 to c1 (rounding margin 1e-3)
+    x, y = (torch.where(wanted, v, float("nan")) for v in (x, y))  # NaN fails every box test
+    x_safe, y_safe = x.nan_to_num(0.0), y.nan_to_num(0.0)
+    row0, row1 = cell_of(y_safe - CELL_PX - 1e-3), cell_of(y_safe)  # (B, K)
+    c0, c1 = cell_of(x_safe - CELL_PX - 1e-3), cell_of(x_safe)
+    row = row0[..., None] + torch.arange(3, device=device)  # (B, K, 3)
+    first = per_image * torch.arange(B, device=device)[:, None, None] + row.clamp(max=side - 1) * side
+    start, stop = begin[first + c0[..., None]], end[first + c1[..., None]]
+    count = torch.where(wanted[..., None] & (row <= row1[..., None]), stop - start, 0).view(-1)
+    run = torch.repeat_interleave(torch.arange(count.numel(), device=device), count)  # (N,)
+    offset = torch.arange(run.numel(), device=device) - (count.cumsum(0) - count).index_select(0, run)
+    face = order.index_select(0, start.view(-1).index_select(0, run) + offset)  # flat b F + f
+    keypoint = run // 3  # flat b K + k
+
+    b_large, f_large = torch.nonzero(~small, as_tuple=True)
+    keypoint = torch.cat([keypoint, (b_large[:, None] * K + torch.arange(K, device=device)).view(-1)])
+    face = torch.cat([face, (b_large * F + f_large).repeat_interleave(K)])
+    px, py = x.reshape(-1).index_select(0, keypoint), y.reshape(-1).index_select(0, keypoint)
+    lo, hi = lo.reshape(-1, 2).index_select(0, face), hi.reshape(-1, 2).index_select(0, face)
+    fits = (px >= lo[:, 0]) & (px <= hi[:, 0]) & (py >= lo[:, 1]) & (py <= hi[:, 1])
+    keypoint, face = keypoint[fits], face[fits]
+    return keypoint // K, keypoint % K, face % F
 
 
 def render_batch(category: Category, R: torch.Tensor, t: torch.Tensor, image_size: int,
