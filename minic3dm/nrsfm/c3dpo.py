@@ -1,0 +1,365 @@
+"""C3DPO: lifting 2D keypoints to 3D with a learned shape basis (C3DM Sec. 3.2, App. C).
+
+``fit_c3dpo`` is the NR-SFM teacher of C3DM: from the 2D keypoints of N independent images it
+learns a shape basis ``B`` (mean + D deformation shapes), and for every image the coefficients
+``alpha``, the rotation ``R`` and the translation ``t`` such that
+
+    keypoints_3d = R (B_0 + sum_d alpha_d B_d) + t        (camera frame)
+
+projects onto the keypoints. Two stages:
+
+1. **C3DPO** (Novotny et al. 2019): the networks of ``c3dpo_net`` trained with the losses of
+   ``c3dpo_losses`` (reprojection or ray projection + canonicalisation), with in-plane
+   rotation augmentation, by Adam on minibatches. The mean shape starts from a rigid
+   Tomasi-Kanade factorisation (missing keypoints imputed at rank 3): from a random start,
+   with a narrow range of views (``face``: yaw within +-60 deg), the depth of the mean shape
+   grows faster than the rotations spread, and training settles on a shape stretched 3x in
+   depth seen under 3x smaller rotations; the metric upgrade of the rigid fit gets the
+   depth scale right from the first step.
+2. **Refinement** (bundle adjustment): starting from the networks' predictions, every frame's
+   ``alpha`` and ``R`` become free parameters and are optimised, together with the basis, on
+   the same losses (without Psi), full batch. The network must fit one smooth function to
+   all frames and stops at a residual of a few per cent of the shape size; the per-frame
+   parameters then converge to the exact solution on noise-free data, in seconds (see
+   ``benchmarks/RESULTS.md``, "NR-SFM"). ``n_refine_steps=0`` gives plain C3DPO.
+
+Units. Orthographic: the keypoints may be in any image-plane units (pixels with ``K = f I``
+are canonical units times f); the 3D points come back in those units, ``y = (R X)_xy + t_xy``,
+with ``t_xy`` from centring and ``t_z = 0`` (depth is unobservable). Internally the keypoints
+are centred and divided by one global scale. Perspective: pixels and intrinsics; shape and
+translation can be scaled together without changing a ray, so the scale is fixed by giving the
+mean shape ``B_0`` unit RMS radius (the convention of ``data_synth``'s canonical frame), and
+every keypoint is assumed at least one such radius in front of the camera
+(``c3dpo_losses.MIN_DEPTH``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tqdm.auto import tqdm
+
+from minic3dm.geometry import matrix_to_rotation_6d, pixel_rays, random_rotations, rotation_6d_to_matrix
+
+from .c3dpo_losses import (best_hypothesis_loss, canonicalization_loss, deformation_energy, network_input,
+                           reprojection_loss, rotate_in_plane, translation)
+from .c3dpo_net import C3DPOModel
+from .empca import _impute_rank3
+from .factorization import fit_rigid_factorization, validate_keypoints
+
+
+@dataclass
+class C3DPOConfig:
+    """Hyperparameters of ``fit_c3dpo``; the defaults are the ones measured in
+    ``benchmarks/RESULTS.md`` (random views: normalised error < 0.18 in under 5 minutes).
+
+    Attributes:
+        n_basis: D, the number of deformation shapes.
+        n_hypotheses: M, the (alpha, R) candidates Phi predicts per frame (winner takes all).
+        hidden, n_layers: width and number of residual blocks of Phi and Psi.
+        n_steps: Adam steps of stage 1 (C3DPO).
+        batch_size: frames per step.
+        lr: peak learning rate (linear warm-up, then cosine decay to 0).
+        warmup: fraction of ``n_steps`` spent warming up.
+        eps: pseudo-Huber threshold, in normalised units (keypoints of RMS radius 1).
+        canonicalization_weight: weight of the canonicalisation loss against reprojection.
+        deformation_weight: weight of the deformation energy ``|X - B_0|^2`` (both stages).
+        augment_in_plane: rotate each training frame by a random in-plane angle.
+        n_refine_steps: Adam steps of stage 2 (per-frame refinement); 0 skips it.
+        refine_lr: its initial learning rate (cosine decay to 0).
+        seed: the one seed of every random draw (initialisation, batches, augmentation).
+    """
+
+    n_basis: int = 4
+    n_hypotheses: int = 4
+    hidden: int = 256
+    n_layers: int = 3
+    n_steps: int = 600
+    batch_size: int = 256
+    lr: float = 3e-3
+    warmup: float = 0.05
+    eps: float = 0.01
+    canonicalization_weight: float = 0.1
+    deformation_weight: float = 0.1
+    augment_in_plane: bool = True
+    n_refine_steps: int = 1500
+    refine_lr: float = 1e-2
+    seed: int = 0
+
+
+@dataclass
+class C3DPOResult:
+    """A fitted C3DPO model and its reconstruction of the training (or ``predict``) frames.
+
+    Attributes:
+        basis: (D + 1, K, 3) ``[B_0, B_1, ..., B_D]``, mean shape first, in output units.
+        alpha: (N, D) shape coefficients.
+        R: (N, 3, 3) rotations, canonical to camera frame (column vectors, det +1).
+        t: (N, 3) translations; orthographic: ``(t_x, t_y, 0)``.
+        keypoints_3d: (N, K, 3) camera-frame points ``R (B_0 + sum_d alpha_d B_d) + t``.
+        history: per-step losses: ``"reprojection"``, ``"canonicalization"`` (stage 1) and
+            ``"refine"`` (stage 2), lists of floats.
+        model: the trained ``C3DPOModel`` (networks Phi, Psi and the refined basis).
+        config: the ``C3DPOConfig`` used.
+        camera: ``"orthographic"`` or ``"perspective"``.
+        scale: orthographic: the global scale dividing the centred keypoints; 1 otherwise.
+        intrinsics: perspective: the (3, 3) or (N, 3, 3) intrinsics of the fit; else None.
+    """
+
+    basis: torch.Tensor
+    alpha: torch.Tensor
+    R: torch.Tensor
+    t: torch.Tensor
+    keypoints_3d: torch.Tensor
+    history: dict
+    model: C3DPOModel
+    config: C3DPOConfig
+    camera: str
+    scale: float = 1.0
+    intrinsics: torch.Tensor | None = None
+
+    def predict(self, keypoints: torch.Tensor, visibility: torch.Tensor | None = None,
+                intrinsics: torch.Tensor | None = None, progress: bool = False) -> "C3DPOResult":
+        """Lifts new keypoints with the fitted basis: Phi's best hypothesis, then the per-frame
+        refinement with the basis held fixed.
+
+        Args:
+            keypoints: (N', K, 2) in the units of the fit (pixels for perspective).
+            visibility: (N', K) bool / weights in [0, 1], or None for all visible.
+            intrinsics: perspective only: (3, 3) or (N', 3, 3); default: the fit's (3, 3).
+            progress: show a tqdm bar.
+
+        Returns:
+            a ``C3DPOResult`` for the new frames sharing this one's model and basis.
+        """
+        if self.camera == "perspective":
+            if intrinsics is None:
+                if self.intrinsics.dim() != 2:
+                    raise ValueError("intrinsics must be given: the fit had one (3, 3) matrix per frame.")
+                intrinsics = self.intrinsics
+            camera = intrinsics
+        elif intrinsics is not None:
+            raise ValueError("intrinsics must be None for an orthographic fit.")
+        else:
+            camera = "orthographic"
+        device = self.basis.device
+        views = _prepare_views(keypoints, visibility, camera, device, scale=self.scale)
+        with torch.no_grad():
+            alpha, R = _initial_guess(self.model, views, self.config.eps)
+        alpha, R, refine_history = _refine(self.model, views, alpha, R, self.config, fix_basis=True,
+                                           progress=progress)
+        return _assemble(self.model, views, alpha, R, {"refine": refine_history}, self.config)
+
+
+def fit_c3dpo(keypoints: torch.Tensor, visibility: torch.Tensor | None = None, camera="orthographic", *,
+              n_basis: int | None = None, seed: int | None = None, n_steps: int | None = None,
+              config: C3DPOConfig | None = None, device=None, progress: bool = True) -> C3DPOResult:
+    """Fits C3DPO to the 2D keypoints of N frames and lifts them to 3D.
+
+    Args:
+        keypoints: (N, K, 2) keypoints; any value (even NaN) where invisible.
+        visibility: (N, K) bool or weights in [0, 1], or None for all visible; every frame
+            needs at least one visible keypoint.
+        camera: ``"orthographic"`` (keypoints in any image-plane units), or the intrinsics of
+            a perspective camera as a tensor (3, 3) or (N, 3, 3) (keypoints in pixels).
+        n_basis, seed, n_steps: override those fields of ``config``.
+        config: hyperparameters (default ``C3DPOConfig()``).
+        device: where to compute (default: the device of ``keypoints``).
+        progress: show tqdm bars.
+
+    Returns:
+        a ``C3DPOResult`` (tensors on ``device``).
+    """
+    config = config if config is not None else C3DPOConfig()
+    if not isinstance(config, C3DPOConfig):
+        raise ValueError(f"config must be a C3DPOConfig, got {type(config).__name__}.")
+    overrides = {k: v for k, v in dict(n_basis=n_basis, seed=seed, n_steps=n_steps).items() if v is not None}
+    config = C3DPOConfig(**{**config.__dict__, **overrides})
+    _check_config(config)
+    device = torch.device(device) if device is not None else (
+        keypoints.device if torch.is_tensor(keypoints) else torch.device("cpu"))
+    views = _prepare_views(keypoints, visibility, camera, device)
+
+    generator = torch.Generator().manual_seed(config.seed)
+    model = C3DPOModel(views.q.shape[1], config.n_basis, config.n_hypotheses, config.hidden, config.n_layers,
+                       unit_mean=views.perspective, generator=generator).to(device)
+    with torch.no_grad():
+        model.basis.mean.copy_(_rigid_mean_shape(views))
+    history = _train(model, views, config, generator, progress)
+    with torch.no_grad():
+        alpha, R = _initial_guess(model, views, config.eps)
+    alpha, R, history["refine"] = _refine(model, views, alpha, R, config, fix_basis=False, progress=progress)
+    return _assemble(model, views, alpha, R, history, config)
+
+
+@dataclass
+class _Views:
+    """Validated keypoints in C3DPO's normalised units (see ``c3dpo_losses``).
+
+    q (N, K, 2) normalised points (0 where invisible), w (N, K) float visibility, and what
+    maps back to output units: orthographic ``centre`` (N, 2) and ``scale``; perspective the
+    ``intrinsics``."""
+
+    q: torch.Tensor
+    w: torch.Tensor
+    perspective: bool
+    centre: torch.Tensor | None = None
+    scale: float = 1.0
+    intrinsics: torch.Tensor | None = None
+
+
+def _prepare_views(keypoints, visibility, camera, device, scale: float | None = None) -> _Views:
+    """Validates the inputs (ValueError naming the argument) and normalises the keypoints."""
+    y, w = validate_keypoints(keypoints, visibility)  # float64, invisible zeroed
+    N, K, _ = y.shape
+    if (w.sum(1) <= 0).any():
+        bad = torch.nonzero(w.sum(1) <= 0)[:, 0].tolist()
+        raise ValueError(f"visibility: every frame needs a visible keypoint; frames {bad[:10]} have none.")
+    y, w = y.to(device=device, dtype=torch.float32), w.to(device=device, dtype=torch.float32)
+    if isinstance(camera, str):
+        if camera != "orthographic":
+            raise ValueError(f"camera must be 'orthographic' or a perspective intrinsics tensor (3, 3) or "
+                             f"(N, 3, 3), got {camera!r}.")
+        centre = (w[..., None] * y).sum(1) / w.sum(1, keepdim=True)  # (N, 2)
+        centred = (y - centre[:, None]) * w[..., None]
+        if scale is None:
+            scale = float((centred.pow(2).sum() / w.sum()).sqrt())
+            if not scale > 0:
+                raise ValueError("keypoints: the visible keypoints must not all coincide within each frame.")
+        return _Views(centred / scale, w, perspective=False, centre=centre, scale=scale)
+    if not torch.is_tensor(camera) or camera.shape not in ((3, 3), (N, 3, 3)):
+        got = tuple(camera.shape) if torch.is_tensor(camera) else type(camera).__name__
+        raise ValueError(f"camera must be 'orthographic' or intrinsics of shape (3, 3) or ({N}, 3, 3), got {got}.")
+    Kmat = camera.to(device=device, dtype=torch.float32)
+    if not torch.isfinite(Kmat).all() or (torch.linalg.det(Kmat) == 0).any():
+        raise ValueError("camera intrinsics must be finite and invertible.")
+    rays = pixel_rays(y, Kmat if Kmat.dim() == 3 else Kmat.expand(N, 3, 3))  # (N, K, 3)
+    if (rays[..., 2] <= 0).any():
+        raise ValueError("camera intrinsics must map pixels to rays in front of the camera (K[2, 2] > 0).")
+    q = rays[..., :2] / rays[..., 2:] * w[..., None]  # calibrated image coordinates
+    return _Views(q, w, perspective=True, intrinsics=Kmat)
+
+
+def _rigid_mean_shape(views: _Views) -> torch.Tensor:
+    """(K, 3) the rigid Tomasi-Kanade shape of the normalised keypoints (perspective: of the
+    per-frame normalised ones, a weak-perspective approximation)."""
+    q = network_input(views.q, views.w, views.perspective).double()
+    w = views.w.double()
+    return fit_rigid_factorization(_impute_rank3(q, w)).basis[0].to(views.q.dtype)
+
+
+def _check_config(config: C3DPOConfig) -> None:
+    positive = ("n_basis", "n_hypotheses", "hidden", "n_layers", "n_steps", "batch_size")
+    for name in positive:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"config.{name} must be an int >= 1, got {value!r}.")
+    if isinstance(config.n_refine_steps, bool) or not isinstance(config.n_refine_steps, int) \
+            or config.n_refine_steps < 0:
+        raise ValueError(f"config.n_refine_steps must be an int >= 0, got {config.n_refine_steps!r}.")
+    for name in ("lr", "eps", "refine_lr"):
+        value = getattr(config, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"config.{name} must be a finite number > 0, got {value!r}.")
+    if not 0 <= config.warmup < 1:
+        raise ValueError(f"config.warmup must be in [0, 1), got {config.warmup!r}.")
+    for name in ("canonicalization_weight", "deformation_weight"):
+        value = getattr(config, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"config.{name} must be a finite number >= 0, got {value!r}.")
+
+
+def _train(model: C3DPOModel, views: _Views, config: C3DPOConfig, generator: torch.Generator,
+           progress: bool) -> dict:
+    """Stage 1: C3DPO's losses on random minibatches, Adam with warm-up and cosine decay."""
+    N, device = len(views.q), views.q.device
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    n_warm = max(1, round(config.warmup * config.n_steps))
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: _warmup_cosine(step, n_warm, config.n_steps))
+    history = {"reprojection": [], "canonicalization": []}
+    for _ in tqdm(range(config.n_steps), desc="C3DPO", disable=not progress):
+        index = torch.randint(0, N, (config.batch_size,), generator=generator).to(device)
+        q, w = views.q[index], views.w[index]
+        if config.augment_in_plane:
+            q = rotate_in_plane(q, (2 * math.pi * torch.rand(config.batch_size, generator=generator)).to(device))
+        alpha, R = model.phi(network_input(q, w, views.perspective), w)  # (B, M, D), (B, M, 3, 3)
+        l_repro, alpha, R, X = best_hypothesis_loss(alpha, R, model.basis(alpha), q, w, views.perspective,
+                                                    config.eps)
+        R_tilde = random_rotations(config.batch_size, generator).to(device)
+        l_canon = canonicalization_loss(model.psi, model.basis, X, R_tilde, config.eps)
+        l_deform = deformation_energy(X, model.basis.basis()[0])
+        loss = (l_repro.mean() + config.canonicalization_weight * l_canon.mean()
+                + config.deformation_weight * l_deform.mean())
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        history["reprojection"].append(l_repro.mean().item())
+        history["canonicalization"].append(l_canon.mean().item())
+    return history
+
+
+def _warmup_cosine(step: int, n_warm: int, n_steps: int) -> float:
+    """Learning-rate factor: linear warm-up over ``n_warm`` steps, then cosine decay to 0."""
+    if step < n_warm:
+        return (step + 1) / n_warm
+    return 0.5 * (1 + math.cos(math.pi * (step - n_warm) / max(n_steps - n_warm, 1)))
+
+
+def _initial_guess(model: C3DPOModel, views: _Views, eps: float, chunk: int = 4096):
+    """Phi's best hypothesis for every frame: alpha (N, D), R (N, 3, 3)."""
+    alphas, Rs = [], []
+    for start in range(0, len(views.q), chunk):
+        q, w = views.q[start:start + chunk], views.w[start:start + chunk]
+        alpha, R = model.phi(network_input(q, w, views.perspective), w)
+        _, alpha, R, _ = best_hypothesis_loss(alpha, R, model.basis(alpha), q, w, views.perspective, eps)
+        alphas.append(alpha)
+        Rs.append(R)
+    return torch.cat(alphas), torch.cat(Rs)
+
+
+def _refine(model: C3DPOModel, views: _Views, alpha: torch.Tensor, R: torch.Tensor, config: C3DPOConfig,
+            fix_basis: bool, progress: bool):
+    """Stage 2: per-frame alpha and R (6D) as free parameters, with the basis unless
+    ``fix_basis``, minimising the mean reprojection loss over all frames (Adam, cosine decay).
+
+    Returns:
+        alpha (N, D), R (N, 3, 3) detached, and the loss per step; the refined basis is
+        written into ``model.basis``.
+    """
+    alpha = alpha.detach().clone().requires_grad_(True)
+    d6 = matrix_to_rotation_6d(R.detach()).requires_grad_(True)
+    params = [alpha, d6] + ([] if fix_basis else list(model.basis.parameters()))
+    optimizer = torch.optim.Adam(params, lr=config.refine_lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, max(config.n_refine_steps, 1))
+    history = []
+    for _ in tqdm(range(config.n_refine_steps), desc="C3DPO refine", disable=not progress):
+        with torch.set_grad_enabled(not fix_basis):
+            basis = model.basis.basis()
+        X = model.basis(alpha, basis)
+        loss = (reprojection_loss(X, rotation_6d_to_matrix(d6), views.q, views.w, views.perspective,
+                                  config.eps).mean()
+                + config.deformation_weight * deformation_energy(X, basis[0]).mean())
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        history.append(loss.item())
+    return alpha.detach(), rotation_6d_to_matrix(d6.detach()), history
+
+
+def _assemble(model: C3DPOModel, views: _Views, alpha: torch.Tensor, R: torch.Tensor, history: dict,
+              config: C3DPOConfig) -> C3DPOResult:
+    """The result in output units (see the module docstring)."""
+    with torch.no_grad():
+        basis = model.basis.basis()  # (D + 1, K, 3)
+        X_rot = model.basis(alpha, basis) @ R.transpose(1, 2)  # (N, K, 3)
+        t = translation(X_rot, views.q, views.w, views.perspective)  # (N, 3)
+        if not views.perspective:
+            s = views.scale
+            basis, X_rot = s * basis, s * X_rot
+            t = s * t + torch.cat([views.centre, torch.zeros_like(views.centre[:, :1])], dim=1)
+    return C3DPOResult(basis=basis, alpha=alpha, R=R, t=t, keypoints_3d=X_rot + t[:, None], history=history,
+                       model=model, config=config, camera="perspective" if views.perspective else "orthographic",
+                       scale=views.scale, intrinsics=views.intrinsics)

@@ -1,0 +1,159 @@
+"""The C3DPO losses and the two camera models they work in (C3DM Sec. 3.2 and App. C).
+
+C3DPO works on *normalised* 2D points ``q`` (N, K, 2):
+
+- orthographic: ``q = (y - c_n) / s``, the keypoints centred per frame (the translation is
+  unobservable in depth and removed by centring) and divided by one global scale ``s``;
+- perspective: ``q = (K^-1 [y; 1])_xy``, calibrated image coordinates, whose unit rays are
+  ``r = [q; 1] / |[q; 1]|`` (App. C).
+
+Losses, each a per-frame mean over the visible keypoints:
+
+- reprojection (C3DPO Eq. 4): ``|(R X_k)_xy + t_xy - q_k|_eps`` with ``t`` from centring
+  (``geometry.orthographic_translation``);
+- ray projection (App. C Eq. 16): ``|X_cam,k - (r_k^T X_cam,k) r_k|_eps`` with
+  ``X_cam = R X + t*`` and ``t*`` the closed-form Eq. (17)
+  (``geometry.perspective_translation``), differentiated through. The residual is divided
+  by the depth ``z_c`` of the frame's centroid, which makes it an angle, about the
+  reprojection error in calibrated units: the ray distance of a shape scaled by ``c`` (with
+  ``t*`` scaled too) is ``c`` times larger, so the raw distance rewards shrinking every
+  shape towards the camera centre, and dividing by the shape's radius instead still
+  discounts the errors of a shape placed next to the camera by ``z_c / radius`` (we saw
+  ``car`` collapse to that). A ray is a whole line through the camera centre, so a shape
+  could also lie on the rays *behind* the camera, or crowd next to the camera centre; a
+  hinge ``relu(m - z_k / radius)`` (cheirality: every point lies at least ``m = 1`` shape
+  radius in front of the camera, true of any camera that sees the whole object from
+  outside) rules that out, is zero at the true solution, and keeps ``z_c`` away from 0;
+- canonicalisation (C3DPO Eq. 6): ``|X - B(Psi(R~ X))|_eps`` for a random rotation ``R~``;
+- deformation energy ``|X - B_0|^2`` (our addition, a weak prior like EM-PPCA's Gaussian on
+  alpha): with a narrow range of viewpoints a shape stretched in depth, seen under smaller
+  rotations, reprojects equally well once the basis holds scaled copies of the mean shape;
+  of that family of solutions the true one deforms the mean shape least.
+
+``|.|_eps`` is the pseudo-Huber penalty (``geometry.pseudo_huber``).
+"""
+from __future__ import annotations
+
+import torch
+
+from minic3dm.geometry import (
+    orthographic_translation,
+    perspective_translation,
+    pseudo_huber,
+    ray_distance,
+)
+
+MIN_DEPTH = 1.0  # the cheirality margin m, in shape radii
+
+
+def rays_from_normalised(q: torch.Tensor) -> torch.Tensor:
+    """Unit rays (..., K, 3) through calibrated image points q (..., K, 2): ``[q; 1] / |[q; 1]|``."""
+    h = torch.cat([q, torch.ones_like(q[..., :1])], dim=-1)
+    return h / h.norm(dim=-1, keepdim=True)
+
+
+def network_input(q: torch.Tensor, visibility: torch.Tensor, perspective: bool) -> torch.Tensor:
+    """What Phi reads: q centred on its visible centroid; for perspective also divided by its
+    RMS radius, since the apparent size there measures the distance, which ``t*`` solves for.
+
+    Args:
+        q: (B, K, 2) normalised points; visibility: (B, K) float.
+
+    Returns:
+        (B, K, 2).
+    """
+    w = visibility[..., None]
+    centred = q - (w * q).sum(1, keepdim=True) / w.sum(1, keepdim=True)
+    if not perspective:
+        return centred
+    rms = ((w * centred.pow(2)).sum((1, 2)) / w.sum((1, 2))).sqrt()
+    return centred / rms.clamp_min(1e-8)[:, None, None]
+
+
+def rotate_in_plane(q: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """Rotates (B, K, 2) points about the origin by angles theta (B,): the in-plane rotation
+    augmentation. The origin is the frame centroid (orthographic) or the principal point
+    (perspective), so the rotated frame is exactly the view of a camera rolled by theta."""
+    c, s = theta.cos(), theta.sin()
+    Rz = torch.stack([c, -s, s, c], dim=-1).view(-1, 2, 2)
+    return q @ Rz.transpose(1, 2)
+
+
+def translation(X_rot: torch.Tensor, q: torch.Tensor, visibility: torch.Tensor, perspective: bool) -> torch.Tensor:
+    """The closed-form translation (B, 3) of rotated shapes X_rot (B, K, 3) to points q."""
+    if perspective:
+        return perspective_translation(X_rot, rays_from_normalised(q), visibility)
+    return orthographic_translation(X_rot, q, visibility)
+
+
+def reprojection_loss(X: torch.Tensor, R: torch.Tensor, q: torch.Tensor, visibility: torch.Tensor,
+                      perspective: bool, eps: float) -> torch.Tensor:
+    """C3DPO Eq. (4) (orthographic) or App. C Eq. (16) (perspective), per frame.
+
+    Args:
+        X: (B, K, 3) canonical shapes; R: (B, 3, 3) rotations.
+        q: (B, K, 2) normalised points; visibility: (B, K) float, one > 0 per frame.
+        perspective: the camera model; eps: the pseudo-Huber threshold.
+
+    Returns:
+        (B,) the mean penalty over the visible keypoints of each frame.
+    """
+    X_rot = X @ R.transpose(1, 2)  # (B, K, 3)
+    t = translation(X_rot, q, visibility, perspective)  # (B, 3)
+    if perspective:
+        radius = (X - X.mean(1, keepdim=True)).pow(2).sum(-1).mean(-1).sqrt()[:, None]  # (B, 1)
+        X_cam = X_rot + t[:, None]  # (B, K, 3)
+        z_c = X_cam[..., 2].mean(1, keepdim=True).clamp_min(MIN_DEPTH * radius)  # (B, 1)
+        residual = ray_distance(X_cam, rays_from_normalised(q)) / z_c[..., None]
+        penalty = pseudo_huber(residual, eps) + torch.relu(MIN_DEPTH - X_cam[..., 2] / radius)  # (B, K)
+    else:
+        residual = X_rot[..., :2] + t[:, None, :2] - q  # (B, K, 2)
+        penalty = pseudo_huber(residual, eps)  # (B, K)
+    return (visibility * penalty).sum(1) / visibility.sum(1)
+
+
+def best_hypothesis_loss(alpha: torch.Tensor, R: torch.Tensor, X: torch.Tensor, q: torch.Tensor,
+                         visibility: torch.Tensor, perspective: bool, eps: float):
+    """Scores M hypotheses per frame and keeps the best ("winner takes all").
+
+    Args:
+        alpha: (B, M, D); R: (B, M, 3, 3); X: (B, M, K, 3) the hypotheses' shapes.
+        q, visibility, perspective, eps: as ``reprojection_loss``.
+
+    Returns:
+        loss (B,) of the best hypothesis, and its alpha (B, D), R (B, 3, 3), X (B, K, 3).
+    """
+    B, M, K, _ = X.shape
+    loss = reprojection_loss(
+        X.flatten(0, 1), R.flatten(0, 1), q.repeat_interleave(M, 0), visibility.repeat_interleave(M, 0),
+        perspective, eps,
+    ).view(B, M)
+    best = loss.argmin(1)  # (B,)
+    frames = torch.arange(B, device=X.device)
+    return loss[frames, best], alpha[frames, best], R[frames, best], X[frames, best]
+
+
+def canonicalization_loss(psi, basis, X: torch.Tensor, R_tilde: torch.Tensor, eps: float) -> torch.Tensor:
+    """C3DPO Eq. (6): Psi must undo a random rotation, ``|X - B(Psi(R~ X))|_eps``, per frame.
+
+    Args:
+        psi: the canonicalisation network; basis: the ``ShapeBasis``.
+        X: (B, K, 3) shapes predicted by Phi; R_tilde: (B, 3, 3) random rotations.
+
+    Returns:
+        (B,) mean penalty over the keypoints.
+    """
+    alpha_prime = psi(X @ R_tilde.transpose(1, 2))  # (B, D)
+    return pseudo_huber(basis(alpha_prime) - X, eps).mean(-1)
+
+
+def deformation_energy(X: torch.Tensor, B0: torch.Tensor) -> torch.Tensor:
+    """Mean squared deformation ``|X_k - B_0k|^2`` over the keypoints, per frame.
+
+    Args:
+        X: (B, K, 3) shapes; B0: (K, 3) the mean shape.
+
+    Returns:
+        (B,).
+    """
+    return (X - B0).pow(2).sum(-1).mean(-1)

@@ -1,0 +1,150 @@
+"""C3DPO (``minic3dm.nrsfm.fit_c3dpo``): recovered 3D keypoints against ground truth.
+
+Thresholds were set from measurement (1 CPU thread, torch 2.13) with a margin, and are far
+below the flat-depth baseline that knows nothing about 3D; each comment states both numbers.
+"""
+import math
+
+import pytest
+import torch
+
+from data_synth.dataset import make_dataset
+from data_synth.lowrank import random_lowrank_keypoints
+from minic3dm.geometry import project_perspective, unproject_orthographic
+from minic3dm.nrsfm.c3dpo import C3DPOConfig, C3DPOResult, fit_c3dpo
+from minic3dm.nrsfm.metrics import flat_depth_baseline, normalised_error
+
+SMALL = C3DPOConfig(n_basis=8, n_steps=300, n_refine_steps=500)
+
+
+@pytest.fixture(scope="module")
+def face():
+    """240 rendered ``face`` frames (orthographic, 45 keypoints, yaw within +-60 deg), split
+    200 / 40, with the keypoints in canonical image-plane units like the ground truth."""
+    ds = make_dataset("face", 240, seed=3, progress=False).arrays
+    K = torch.from_numpy(ds["intrinsics"])
+    y = unproject_orthographic(torch.from_numpy(ds["keypoints"]), K)
+    v = torch.from_numpy(ds["keypoint_visibility"])
+    X = torch.from_numpy(ds["keypoints_3d"])
+    return y, v, X
+
+
+@pytest.fixture(scope="module")
+def face_fit(face):
+    y, v, _ = face
+    return fit_c3dpo(y[:200], v[:200], config=SMALL, seed=0, progress=False)
+
+
+def test_face_reconstruction(face, face_fit):
+    # Measured: 0.033 (flat depth 0.30). Threshold 0.06.
+    y, v, X = face
+    r = face_fit
+    N, K = 200, y.shape[1]
+    assert r.basis.shape == (SMALL.n_basis + 1, K, 3)
+    assert r.alpha.shape == (N, SMALL.n_basis) and r.R.shape == (N, 3, 3) and r.t.shape == (N, 3)
+    assert torch.allclose(r.R @ r.R.transpose(1, 2), torch.eye(3).expand(N, 3, 3), atol=1e-4)
+    assert torch.all(torch.linalg.det(r.R) > 0)
+    assert torch.all(r.t[:, 2] == 0)
+    error = normalised_error(r.keypoints_3d, X[:200], v[:200]).mean().item()
+    flat = normalised_error(flat_depth_baseline(y[:200].nan_to_num()), X[:200], v[:200]).mean().item()
+    assert error < 0.06 and flat > 0.25
+    # The model reprojects onto the visible keypoints: y = (R X)_xy + t_xy.
+    residual = (r.keypoints_3d[..., :2] - y[:200]).norm(dim=-1)[v[:200]]
+    assert residual.mean() < 0.02 * y[:200][v[:200]].std()
+
+
+def test_face_predict_held_out(face, face_fit):
+    # Measured: 0.036 on 40 held-out frames (flat depth 0.30). Threshold 0.07.
+    y, v, X = face
+    r = face_fit.predict(y[200:], v[200:])
+    assert isinstance(r, C3DPOResult) and r.keypoints_3d.shape == (40, y.shape[1], 3)
+    assert torch.equal(r.basis, face_fit.basis)
+    assert normalised_error(r.keypoints_3d, X[200:], v[200:]).mean().item() < 0.07
+
+
+def _perspective_lowrank(n: int, seed: int):
+    """Low-rank shapes (unit RMS mean, 3 modes of 20%) seen by a perspective camera from
+    random views, 3 units away (f = 100 px, 64 px image)."""
+    d = random_lowrank_keypoints(n_frames=n, n_keypoints=12, n_modes=3, magnitude=0.2, seed=seed)
+    K = torch.tensor([[100.0, 0.0, 32.0], [0.0, 100.0, 32.0], [0.0, 0.0, 1.0]])
+    X_cam = d["keypoints_3d"] + torch.tensor([0.0, 0.0, 3.0])
+    return project_perspective(X_cam, K), K, X_cam
+
+
+def test_perspective_beats_flat_depth():
+    # Measured: 0.016 (flat depth 0.49, both with the per-sample scale alignment of the
+    # metric). Threshold 0.05.
+    y, K, X = _perspective_lowrank(300, seed=1)
+    r = fit_c3dpo(y, None, camera=K, config=C3DPOConfig(n_basis=3, n_steps=300, n_refine_steps=500),
+                  progress=False)
+    assert r.camera == "perspective" and torch.all(r.t[:, 2] > 0)
+    mean_shape_radius = r.basis[0].pow(2).sum(-1).mean().sqrt()
+    assert abs(mean_shape_radius.item() - 1) < 1e-4  # the documented scale convention
+    error = normalised_error(r.keypoints_3d, X, scale_align=True).mean().item()
+    h = torch.linalg.solve(K, torch.cat([y, torch.ones_like(y[..., :1])], -1).transpose(1, 2)).transpose(1, 2)
+    flat = normalised_error(flat_depth_baseline(h[..., :2]), X, scale_align=True).mean().item()
+    assert error < 0.05 and flat > 0.4
+
+
+def test_determinism():
+    d = random_lowrank_keypoints(n_frames=64, n_keypoints=8, n_modes=2, seed=0)
+    cfg = C3DPOConfig(n_basis=2, n_steps=20, n_refine_steps=20, batch_size=32, hidden=32, n_layers=1)
+    a = fit_c3dpo(d["keypoints"], d["visibility"], config=cfg, seed=5, progress=False)
+    b = fit_c3dpo(d["keypoints"], d["visibility"], config=cfg, seed=5, progress=False)
+    c = fit_c3dpo(d["keypoints"], d["visibility"], config=cfg, seed=6, progress=False)
+    assert torch.equal(a.keypoints_3d, b.keypoints_3d) and torch.equal(a.basis, b.basis)
+    assert a.history == b.history
+    assert not torch.equal(a.keypoints_3d, c.keypoints_3d)
+
+
+def test_invisible_keypoints_may_hold_nan():
+    d = random_lowrank_keypoints(n_frames=64, n_keypoints=8, n_modes=2, seed=0)
+    y, v = d["keypoints"].clone(), d["visibility"].clone()
+    v[:, 0] = False
+    y[:, 0] = math.nan
+    cfg = C3DPOConfig(n_basis=2, n_steps=5, n_refine_steps=5, batch_size=16, hidden=16, n_layers=1)
+    r = fit_c3dpo(y, v, config=cfg, progress=False)
+    assert torch.isfinite(r.keypoints_3d).all()
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda y, v: (y[..., :1], v), "keypoints"),
+        (lambda y, v: (y[0], v), "keypoints"),
+        (lambda y, v: (y, v[:, :-1]), "visibility"),
+        (lambda y, v: (y.index_put((torch.tensor([3]), torch.tensor([1])), torch.tensor(math.nan)), v), "keypoints"),
+        (lambda y, v: (y, v.index_put((torch.tensor([2]),), torch.tensor(False))), "visibility"),
+    ],
+)
+def test_bad_inputs_raise(change, match):
+    d = random_lowrank_keypoints(n_frames=16, n_keypoints=8, n_modes=2, seed=0)
+    y, v = change(d["keypoints"], d["visibility"])
+    with pytest.raises(ValueError, match=match):
+        fit_c3dpo(y, v, progress=False)
+
+
+@pytest.mark.parametrize("camera", ["perspective", "weak", torch.eye(2), torch.eye(3).expand(5, 3, 3), [[1, 0]],
+                                    torch.zeros(3, 3)])
+def test_bad_camera_raises(camera):
+    d = random_lowrank_keypoints(n_frames=16, n_keypoints=8, n_modes=2, seed=0)
+    with pytest.raises(ValueError, match="camera"):
+        fit_c3dpo(d["keypoints"], d["visibility"], camera=camera, progress=False)
+
+
+@pytest.mark.parametrize("field, value", [("n_basis", 0), ("n_steps", -1), ("lr", float("nan")),
+                                          ("n_refine_steps", 1.5), ("canonicalization_weight", -1.0)])
+def test_bad_config_raises(field, value):
+    d = random_lowrank_keypoints(n_frames=16, n_keypoints=8, n_modes=2, seed=0)
+    with pytest.raises(ValueError, match=field):
+        fit_c3dpo(d["keypoints"], d["visibility"], config=C3DPOConfig(**{field: value}), progress=False)
+
+
+def test_predict_checks_camera_arguments():
+    d = random_lowrank_keypoints(n_frames=32, n_keypoints=8, n_modes=2, seed=0)
+    cfg = C3DPOConfig(n_basis=2, n_steps=5, n_refine_steps=5, batch_size=16, hidden=16, n_layers=1)
+    r = fit_c3dpo(d["keypoints"], d["visibility"], config=cfg, progress=False)
+    with pytest.raises(ValueError, match="intrinsics"):
+        r.predict(d["keypoints"], d["visibility"], intrinsics=torch.eye(3))
+    with pytest.raises(ValueError, match="keypoints"):
+        r.predict(d["keypoints"][..., :1], d["visibility"])
