@@ -45,7 +45,7 @@ from minic3dm.geometry import matrix_to_rotation_6d, pixel_rays, random_rotation
 from .c3dpo_losses import (best_hypothesis_loss, canonicalization_loss, deformation_energy, network_input,
                            reprojection_loss, rotate_in_plane, translation)
 from .c3dpo_net import C3DPOModel
-from .empca import _impute_rank3
+from .empca import impute_rank3
 from .factorization import fit_rigid_factorization, validate_keypoints
 
 
@@ -246,7 +246,7 @@ def _rigid_mean_shape(views: _Views) -> torch.Tensor:
     per-frame normalised ones, a weak-perspective approximation)."""
     q = network_input(views.q, views.w, views.perspective).double()
     w = views.w.double()
-    return fit_rigid_factorization(_impute_rank3(q, w)).basis[0].to(views.q.dtype)
+    return fit_rigid_factorization(impute_rank3(q, w)).basis[0].to(views.q.dtype)
 
 
 def _check_config(config: C3DPOConfig) -> None:

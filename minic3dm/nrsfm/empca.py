@@ -55,7 +55,7 @@ class EMPPCAResult(FactorizationResult):
     history: list[float] = field(default_factory=list)
 
 
-def _impute_rank3(y: torch.Tensor, w: torch.Tensor, n_iter: int = 50) -> torch.Tensor:
+def impute_rank3(y: torch.Tensor, w: torch.Tensor, n_iter: int = 50) -> torch.Tensor:
     """Fills missing keypoints with the best rank-3 (rigid) reconstruction, by iterated SVD.
 
     Args:
@@ -181,7 +181,7 @@ def fit_empca(
         raise ValueError("visibility: every frame needs at least 2 visible keypoints.")
     K = y.shape[1]
 
-    rigid = fit_rigid_factorization(_impute_rank3(y, w))
+    rigid = fit_rigid_factorization(impute_rank3(y, w))
     R2, t = rigid.R[:, :2], rigid.t[:, :2]
     scale = rigid.basis[0].pow(2).sum(-1).mean().sqrt()
     g = torch.Generator().manual_seed(seed)
