@@ -1,0 +1,282 @@
+"""Benchmark of C3DM (issue 4, section 4): dense depth and canonical maps after minutes of CPU training.
+
+Setting (per category, per seed):
+1. Data: ``data_synth.make_dataset(category, n_train, seed=1000 + seed)`` for training and a
+   fixed held-out set ``make_dataset(category, n_test, seed=7)`` of other instances, 64 x 64.
+2. Teacher: ``fit_c3dpo`` on the training keypoints only (orthographic: image-plane units from
+   ``unproject_orthographic``; perspective: pixels and K), ``n_basis`` = ``--n-basis``.
+3. C3DM: ``train_c3dm`` for ``--minutes`` of wall-clock training (rendering, teacher fit and
+   evaluation not counted; ``--steps`` trains a fixed number of steps instead, which makes
+   ablations comparable on a shared machine), fresh samples on by default (``--fresh-pool``; 0 trains on the
+   fixed training set); the pools' teacher targets come from ``teacher.predict`` with
+   ``--predict-refine-steps`` refinement steps.
+4. Metrics on the held-out set, against the renderer's ground truth:
+   - ``d_depth`` (paper protocol, ``minic3dm.evaluate.d_depth``, ``relative=True``: units of
+     the ground-truth depth std inside the mask; the model's H/2 maps are read at the H x W
+     pixels by ``minic3dm.model.upsample_maps``). Orthographic categories
+     report the flip-forgiving variant (``flip=True``; the mirror ambiguity of orthography),
+     for the model and the baselines alike.
+   - baselines: the category's ground-truth template (``alpha = 0``) rendered with the
+     model's predicted R and t ("template @ pred R"), and with the ground-truth R and t
+     ("template @ GT R"). The predicted pose lives in the teacher's frame; the template is
+     moved there by the similarity (reflection allowed) that best maps the template's
+     keypoints onto the teacher's mean shape B*_0. Mask pixels the template misses take the
+     depth of the nearest pixel it covers.
+   - canonical-map error (``canonical_map_error``, degrees), the orthogonal alignment fitted
+     on 200 training images (``fit_kappa_alignment``) and applied to the held-out ones.
+   - rotation error (degrees) after the same teacher-to-object frame alignment, and the
+     texture error (mean absolute RGB error of C(kappa; beta) on the mask, App. B).
+5. ``--ablations``: the full loss stack against runs with one loss switched off (and the
+   photometric instead of the filter-bank features).
+
+Run: ``python benchmarks/bench_c3dm.py --category car --minutes 5 --seeds 0 1 2 [--ablations]``
+(``--help`` for the rest). Prints a markdown table; ``--results benchmarks/RESULTS.md`` also
+writes it into the "C3DM" section of that file.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy import ndimage
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
+
+from data_synth import get_category, make_dataset  # noqa: E402
+from data_synth.raster import rasterize  # noqa: E402
+from minic3dm.evaluate import canonical_map_error, d_depth, fit_kappa_alignment  # noqa: E402
+from minic3dm.geometry import procrustes, rotation_angle, unproject_orthographic  # noqa: E402
+from minic3dm.losses import LossWeights  # noqa: E402
+from minic3dm.model import upsample_maps  # noqa: E402
+from minic3dm.nrsfm.c3dpo import fit_c3dpo  # noqa: E402
+from minic3dm.sampling import synthetic_source  # noqa: E402
+from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
+
+SECTION = "## C3DM: {category}"
+TEST_SEED = 7
+# App. F: the mask loss for faces, not cars; w_R and w_emb_align from App. F's grid {1, 10},
+# picked on 800-step runs (cars: 10 and 10 improved every metric; faces: 10 for emb-align
+# doubled the canonical-map error, so 1 and 1).
+CATEGORY_WEIGHTS = {"car": {"w_R": 10.0, "w_emb_align": 10.0}, "face": {"w_mask": 1.0}}
+ABLATIONS = {
+    "no repro": ("weights", {"w_repro": 0.0}),
+    "no percep": ("weights", {"w_percep": 0.0}),
+    "no emb-align": ("weights", {"w_emb_align": 0.0}),
+    "no mask": ("weights", {"w_mask": 0.0}),
+    "no tex": ("weights", {"w_tex_photo": 0.0, "w_tex_percep": 0.0}),
+    "photometric features": ("features", "photometric"),
+}
+TARGETS = {"no repro": "d_depth", "no percep": "kappa err", "no emb-align": "kappa err", "no mask": "d_depth",
+           "no tex": "tex err", "photometric features": "kappa err"}
+
+
+def stack(data, key: str) -> torch.Tensor:
+    return torch.from_numpy(data.arrays[key])
+
+
+def fit_teacher(data, n_basis: int, seed: int):
+    """C3DPO on the training keypoints, in the units ``minic3dm.train.teacher_predict`` uses."""
+    kp, vis, K = stack(data, "keypoints"), stack(data, "keypoint_visibility"), stack(data, "intrinsics")
+    if data.camera == "orthographic":
+        return fit_c3dpo(unproject_orthographic(kp, K), vis, "orthographic", n_basis=n_basis, seed=seed,
+                         progress=False)
+    return fit_c3dpo(kp, vis, K[0], n_basis=n_basis, seed=seed, progress=False)
+
+
+def teacher_frame(category, teacher):
+    """Similarity (s, M, c) with ``teacher mean shape ~ s M (template keypoints) + c``, M orthogonal."""
+    template_kp = category.keypoints_on(category.template_mesh()[0])  # (K, 3)
+    M, c, s = procrustes(template_kp[None].double(), teacher.basis[0][None].double().cpu(), allow_scale=True,
+                         allow_reflection=True)
+    return float(s[0]), M[0].float(), c[0].float()
+
+
+def template_depth(category, R, t, K, camera, size, frame=None):
+    """(B, 1, H, W) depth of the template (alpha = 0) posed by R, t (in the teacher frame if
+    ``frame`` is given), mask pixels it misses filled later by ``fill_missing``."""
+    V, faces = category.template_mesh()
+    if frame is not None:
+        s, M, c = frame
+        V = s * V @ M.T + c
+    X = V[None] @ R.transpose(1, 2) + t[:, None]
+    return rasterize(X, faces, K, camera, size).depth[:, None]
+
+
+def fill_missing(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mask pixels with no template depth take the depth of the nearest covered pixel."""
+    out = depth.clone()
+    for b in range(len(depth)):
+        covered = (depth[b, 0] > 0).numpy()
+        if not covered.any():
+            out[b, 0] = 1.0  # nothing rendered: a constant, which d_depth scores as the mean
+            continue
+        _, (i, j) = ndimage.distance_transform_edt(~covered, return_indices=True)
+        out[b, 0] = torch.from_numpy(depth[b, 0].numpy()[i, j])
+    return out * mask
+
+
+@torch.no_grad()
+def predict(model, data, batch: int = 50):
+    """The model's outputs on ``data`` at the input resolution (H x W)."""
+    outs = {"depth": [], "kappa": [], "R": [], "t": [], "tex": []}
+    for start in range(0, len(data), batch):
+        index = np.arange(start, min(start + batch, len(data)))
+        images, masks = stack(data, "image")[index], stack(data, "mask")[index]
+        out = model.reconstruct(images, masks)
+        full = upsample_maps(out, tuple(images.shape[-2:]))
+        outs["depth"].append(full["depth"])
+        outs["kappa"].append(full["kappa"])
+        outs["R"].append(out.R)
+        outs["t"].append(out.t)
+        rendered = model.C(out.kappa, out.beta)  # (B, 3, H', W')
+        target = F.interpolate(images, size=rendered.shape[-2:], mode="area")
+        m = out.mask.float()
+        outs["tex"].append(((rendered - target).abs().mean(1, keepdim=True) * m).sum((1, 2, 3)) / m.sum((1, 2, 3)))
+    return {k: torch.cat(v) for k, v in outs.items()}
+
+
+def evaluate(model, category, teacher, train, test) -> dict:
+    flip = test.camera == "orthographic"
+    pred_train = predict(model, train.subset(np.arange(min(200, len(train)))))
+    Q = fit_kappa_alignment(pred_train["kappa"], stack(train, "kappa")[:200], stack(train, "mask")[:200])
+    pred = predict(model, test)
+    gt_depth, mask, K = stack(test, "depth"), stack(test, "mask"), stack(test, "intrinsics")
+    frame = teacher_frame(category, teacher)
+    size = gt_depth.shape[-1]
+    tmpl_pred = fill_missing(template_depth(category, pred["R"], pred["t"], K, test.camera, size, frame), mask)
+    tmpl_gt = fill_missing(template_depth(category, stack(test, "R"), stack(test, "t"), K, test.camera, size), mask)
+    s, M, _ = frame
+    Z = torch.diag(torch.tensor([1.0, 1.0, float(torch.linalg.det(M).sign())]))  # orthographic mirror
+    rot_err = torch.rad2deg(rotation_angle(pred["R"] @ M, Z @ stack(test, "R"))).mean()
+    depth_error = lambda d: float(d_depth(d, gt_depth, mask, flip=flip, relative=True).mean())
+    return {"d_depth": depth_error(pred["depth"]), "tmpl pred R": depth_error(tmpl_pred),
+            "tmpl GT R": depth_error(tmpl_gt),
+            "kappa err": canonical_map_error(pred["kappa"], stack(test, "kappa"), mask, alignment=Q),
+            "rot err": float(rot_err), "tex err": float(pred["tex"].mean())}
+
+
+def run(args, category, train, test, teacher, seed: int, variant: str) -> dict:
+    weights = dict(CATEGORY_WEIGHTS[args.category])
+    features = "filterbank"
+    if variant != "full":
+        kind, change = ABLATIONS[variant]
+        if kind == "weights":
+            weights.update(change)
+        else:
+            features = change
+    config = TrainConfig(max_steps=args.steps, max_minutes=None if args.steps else args.minutes, seed=seed, weights=LossWeights(**weights),
+                         features=features, fresh_pool=args.fresh_pool, fresh_every=args.fresh_every,
+                         progress=args.progress)
+    source = synthetic_source(category, image_size=args.image_size) if args.fresh_pool else None
+    start = time.monotonic()
+    model = train_c3dm(train, teacher, config, fresh_source=source)
+    minutes = (time.monotonic() - start) / 60
+    return {"category": args.category, "variant": variant, "seed": seed, "steps": len(model.history),
+            "minutes": minutes, **evaluate(model, category, teacher, train, test)}
+
+
+COLUMNS = ("d_depth", "tmpl pred R", "tmpl GT R", "kappa err", "rot err", "tex err")
+
+
+def table(rows) -> str:
+    head = ("category", "variant", "seed", "steps") + COLUMNS
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * 4 + "---:|" * len(COLUMNS)]
+    groups = {}
+    for r in rows:
+        lines.append(f"| {r['category']} | {r['variant']} | {r['seed']} | {r['steps']} | "
+                     + " | ".join(f"{r[c]:.3f}" if c != "kappa err" and c != "rot err" else f"{r[c]:.1f}"
+                                  for c in COLUMNS) + " |")
+        groups.setdefault((r["category"], r["variant"]), []).append(r)
+    for (cat, variant), rs in groups.items():
+        if len(rs) > 1:
+            mean = {c: np.mean([r[c] for r in rs]) for c in COLUMNS}
+            std = {c: np.std([r[c] for r in rs]) for c in COLUMNS}
+            lines.append(f"| {cat} | {variant} | mean of {len(rs)} | {int(np.mean([r['steps'] for r in rs]))} | "
+                         + " | ".join(f"{mean[c]:.3f} ± {std[c]:.3f}" for c in COLUMNS) + " |")
+    return "\n".join(lines)
+
+
+def write_section(path: Path, title: str, text: str) -> None:
+    """Replaces (or appends) the section ``title`` of the results file, leaving the others alone."""
+    lines = path.read_text().splitlines() if path.exists() else ["# Benchmark results"]
+    out, skipping = [], False
+    for line in lines:
+        if line.startswith("## "):
+            skipping = line.strip() == title
+        if not skipping:
+            out.append(line)
+    path.write_text("\n".join(out).rstrip() + "\n\n" + title + "\n\n" + text.rstrip() + "\n")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--category", choices=sorted(CATEGORY_WEIGHTS), default="car")
+    parser.add_argument("--minutes", type=float, default=5.0, help="training wall-clock budget per run")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="train for this many steps instead of --minutes (load-independent comparisons)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--ablations", action="store_true", help="also run each single-loss ablation")
+    parser.add_argument("--ablation-seeds", type=int, nargs="+", default=None,
+                        help="seeds of the ablation runs (default: the first of --seeds)")
+    parser.add_argument("--n-train", type=int, default=2000)
+    parser.add_argument("--n-test", type=int, default=200)
+    parser.add_argument("--n-basis", type=int, default=None, help="teacher basis size D (default: category's)")
+    parser.add_argument("--fresh-pool", type=int, default=200, help="samples per fresh pool; 0: fixed training set")
+    parser.add_argument("--fresh-every", type=int, default=40, help="steps between fresh pools")
+    parser.add_argument("--predict-refine-steps", type=int, default=300,
+                        help="refinement steps of teacher.predict on fresh pools (the fit keeps its own)")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--progress", action="store_true")
+    parser.add_argument("--results", type=Path, default=None, help="write the table into this RESULTS.md")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    category = get_category(args.category)
+    n_basis = args.n_basis or category.n_alpha
+    test = make_dataset(category, args.n_test, seed=TEST_SEED, image_size=args.image_size, progress=False)
+    rows = []
+    variants = ["full"] + ([v for v in ABLATIONS if v != "no mask" or CATEGORY_WEIGHTS[args.category].get("w_mask")]
+                           if args.ablations else [])
+    ablation_seeds = args.ablation_seeds or args.seeds[:1]
+    for seed in sorted(set(args.seeds) | (set(ablation_seeds) if args.ablations else set())):
+        train = make_dataset(category, args.n_train, seed=1000 + seed, image_size=args.image_size, progress=False)
+        start = time.monotonic()
+        teacher = fit_teacher(train, n_basis, seed)
+        # predict() refines each fresh pool's lifting for n_refine_steps: fewer steps for the
+        # pools (300 instead of 1500 lose ~1 deg of rotation accuracy, at a fifth of the time).
+        teacher = dataclasses.replace(teacher, config=dataclasses.replace(
+            teacher.config, n_refine_steps=args.predict_refine_steps))
+        print(f"[{args.category} seed {seed}] teacher fitted in {(time.monotonic() - start) / 60:.1f} min",
+              flush=True)
+        for variant in variants:
+            if (variant == "full" and seed not in args.seeds) or (variant != "full" and seed not in ablation_seeds):
+                continue
+            row = run(args, category, train, test, teacher, seed, variant)
+            rows.append(row)
+            print({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
+
+    text = table(rows)
+    load = open("/proc/loadavg").read().split()[0] if Path("/proc/loadavg").exists() else "?"
+    notes = [f"- command: `python benchmarks/bench_c3dm.py {' '.join(sys.argv[1:])}`",
+             f"- {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s); "
+             f"load average at the end: {load}",
+             f"- training {f'{args.steps} steps' if args.steps else f'{args.minutes} min'} per run, fresh pool {args.fresh_pool} every {args.fresh_every} steps; "
+             f"teacher C3DPO with D = {n_basis}; held-out set: {args.n_test} images of new instances"]
+    if args.ablations:
+        notes.append("- ablation targets: " + ", ".join(f"{v} -> {m}" for v, m in TARGETS.items()))
+    print(text)
+    print("\n".join(notes))
+    if args.results:
+        write_section(args.results, SECTION.format(category=args.category), text + "\n\n" + "\n".join(notes))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,382 @@
+"""C3DM, the whole model (Sec. 3.1, Eqs. 1-3): image -> canonical map -> dense 3D reconstruction.
+
+The forward pass composes the small networks of ``minic3dm.nets``:
+
+    kappa = Phi(I)                       (B, 3, H', W')   canonical map on S^2
+    alpha, beta, R = heads(I)            (B, D), (B, D'), (B, 3, 3)
+    basis = B(kappa)                     (B, 3, D+1, H', W')   mean shape + D basis vectors
+    X = B(kappa) [1; alpha]              Eq. (1), viewpoint-free points
+    t = argmin_t reprojection(R X + t)   Eq. (5) / App. C Eq. (17), closed form over the mask
+    points = R X + t                     Eq. (2), camera frame
+
+Resolution. For an H x W input the maps have H' = H/2, W' = W/2 (``minic3dm.nets``); map
+pixel ``[i', j']`` covers input pixels ``[2i', 2i'+2) x [2j', 2j'+2)`` and its centre is the
+input pixel ``(2j' + 1, 2i' + 1)``. 2D quantities (intrinsics, masks, keypoints) stay in
+input pixels; the mask at H' (a map pixel is foreground when at least half of it is, see
+``losses.resize_mask``) is returned with the output.
+
+Translation. ``t`` is never regressed (Sec. 3.2). Perspective: the closed-form minimiser of
+the ray distance, App. C Eq. (17). Orthographic: centring the 2D data gives ``t_x, t_y``;
+the depth ``t_z`` is unobservable and is set to ``C3DMConfig.ortho_distance`` so that depth
+maps are positive on the mask, as in ``data_synth`` (no loss or metric depends on it).
+
+Inference API (used by the demo, notebooks and outside checks): ``reconstruct``,
+``full_shape`` (with ``kappa_bank`` to build its bank), ``texture_transfer``, ``save``/``load``.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from minic3dm import geometry
+from minic3dm.losses.maps import check_masks, flatten_map, map_pixel_centres
+from minic3dm.nets import BasisMLP, Backbone, CanonicalMapHead, GlobalHeads, TextureMLP, check_images_masks, deform
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A camera model and its intrinsics, in pixels of the H x W input (conventions.md).
+
+    Attributes:
+        model: ``"orthographic"`` or ``"perspective"``.
+        K: (3, 3) intrinsics shared by the batch, or (B, 3, 3) one per image.
+    """
+
+    model: str
+    K: torch.Tensor
+
+    def __post_init__(self):
+        if self.model not in geometry.CAMERA_MODELS:
+            raise ValueError(f"camera model must be one of {geometry.CAMERA_MODELS}, got {self.model!r}")
+        K = self.K
+        if not isinstance(K, torch.Tensor) or K.dim() not in (2, 3) or tuple(K.shape[-2:]) != (3, 3):
+            got = tuple(K.shape) if isinstance(K, torch.Tensor) else type(K).__name__
+            raise ValueError(f"camera K must have shape (3, 3) or (B, 3, 3), got {got}")
+        if not K.is_floating_point() or not torch.isfinite(K).all():
+            raise ValueError("camera K must be a finite floating-point tensor")
+
+    def batched(self, B: int, like: torch.Tensor) -> torch.Tensor:
+        """K as (B, 3, 3) in the dtype and on the device of ``like``."""
+        if self.K.dim() == 3 and self.K.shape[0] != B:
+            raise ValueError(f"camera K must have shape (3, 3) or (B, 3, 3) with B = {B}, got {tuple(self.K.shape)}")
+        return self.K.to(dtype=like.dtype, device=like.device).expand(B, 3, 3)
+
+
+@dataclass
+class C3DMConfig:
+    """Sizes of the networks and the camera the model was trained for.
+
+    Attributes:
+        D: number of shape basis vectors (alpha's size); must equal the teacher's. Paper: 10.
+        D_beta: texture code size D'. Paper: 128; 16 suffices for the synthetic textures.
+        image_size: H = W of the input images (divisible by 16); the maps have H/2.
+        widths: channels of the four backbone stages.
+        fused_channels: channels of the hypercolumn that feeds Phi.
+        phi_hidden: hidden channels of Phi (a 3x3 conv at H/2: the costliest layer per channel).
+        head_hidden: hidden width of the global heads.
+        mlp_hidden: width of the basis and texture MLPs B and C. 64: at 128 these per-pixel
+            MLPs doubled the training step time on the CPU.
+        camera_model: ``"orthographic"`` or ``"perspective"``.
+        intrinsics: (3, 3) K as nested tuples, in input pixels.
+        ortho_distance: the ``t_z`` given to orthographic reconstructions (unobservable).
+    """
+
+    D: int = 10
+    D_beta: int = 16
+    image_size: int = 64
+    widths: tuple[int, ...] = (32, 64, 96, 128)
+    fused_channels: int = 64
+    phi_hidden: int = 32
+    head_hidden: int = 128
+    mlp_hidden: int = 64
+    camera_model: str = "orthographic"
+    intrinsics: tuple[tuple[float, ...], ...] = ((64.0, 0.0, 32.0), (0.0, 64.0, 32.0), (0.0, 0.0, 1.0))
+    ortho_distance: float = 5.0
+
+    def __post_init__(self):
+        self.widths = tuple(int(w) for w in self.widths)
+        self.intrinsics = tuple(tuple(float(v) for v in row) for row in self.intrinsics)
+        if not (isinstance(self.D, int) and self.D >= 0):
+            raise ValueError(f"D must be an int >= 0, got {self.D!r}")
+        if not (isinstance(self.image_size, int) and self.image_size > 0 and self.image_size % 16 == 0):
+            raise ValueError(f"image_size must be a positive multiple of 16, got {self.image_size!r}")
+        if len(self.intrinsics) != 3 or any(len(row) != 3 for row in self.intrinsics):
+            raise ValueError(f"intrinsics must be a 3 x 3 matrix, got {self.intrinsics!r}")
+        CameraSpec(self.camera_model, self.K)  # validates the model name
+
+    @property
+    def K(self) -> torch.Tensor:
+        return torch.tensor(self.intrinsics, dtype=torch.float32)
+
+    @property
+    def camera(self) -> CameraSpec:
+        return CameraSpec(self.camera_model, self.K)
+
+
+@dataclass
+class C3DMOutput:
+    """The forward pass. Maps are at H' x W' = H/2 x W/2; 2D quantities are in input pixels.
+
+    Attributes:
+        kappa: (B, 3, H', W') canonical map, unit vectors (Phi).
+        basis: (B, 3, D+1, H', W') B(kappa): column 0 the mean shape, 1..D the basis vectors.
+        alpha: (B, D) shape codes; beta: (B, D') texture codes; R: (B, 3, 3) rotations.
+        t: (B, 3) translation solved in closed form over the mask (Eq. 5 / App. C Eq. 17).
+        X: (B, 3, H', W') viewpoint-free points, Eq. (1).
+        points: (B, 3, H', W') camera-frame points R X + t, Eq. (2).
+        depth: (B, 1, H', W') z of ``points`` on the mask, 0 outside.
+        mask: (B, 1, H', W') bool, the input mask at map resolution.
+        K: (B, 3, 3) intrinsics used; camera_model: their model name.
+    """
+
+    kappa: torch.Tensor
+    basis: torch.Tensor
+    alpha: torch.Tensor
+    beta: torch.Tensor
+    R: torch.Tensor
+    t: torch.Tensor
+    X: torch.Tensor
+    points: torch.Tensor
+    depth: torch.Tensor
+    mask: torch.Tensor
+    K: torch.Tensor
+    camera_model: str
+
+
+def upsample_maps(out: C3DMOutput, size: tuple[int, int]) -> dict[str, torch.Tensor]:
+    """The H' x W' maps of ``out`` read at the H x W input pixels (e.g. for evaluation).
+
+    Bilinear interpolation that uses only mask pixels (normalised convolution: the masked
+    map and the mask are interpolated and divided), so points predicted outside the mask,
+    which no loss constrains, do not leak into the object's border; where no mask pixel is
+    near, the plain bilinear value is kept.
+
+    Args:
+        out: a C3DMOutput; size: (H, W).
+
+    Returns:
+        dict with ``points`` (B, 3, H, W), ``depth`` (B, 1, H, W) (z of points, everywhere)
+        and ``kappa`` (B, 3, H, W) renormalised onto S^2.
+    """
+    def read(x: torch.Tensor) -> torch.Tensor:
+        up = lambda v: F.interpolate(v, size=size, mode="bilinear", align_corners=False)
+        m = out.mask.to(x.dtype)
+        weight = up(m)
+        return torch.where(weight > 1e-6, up(x * m) / weight.clamp(min=1e-6), up(x))
+
+    points = read(out.points)
+    return {"points": points, "depth": points[:, 2:3], "kappa": F.normalize(read(out.kappa), dim=1, eps=1e-8)}
+
+
+def solve_translation(X: torch.Tensor, R: torch.Tensor, mask: torch.Tensor, K: torch.Tensor,
+                      camera_model: str, image_size: tuple[int, int], ortho_distance: float) -> torch.Tensor:
+    """The translation that best re-projects the posed points onto their own pixels.
+
+    Perspective: App. C Eq. (17) over the mask pixels' rays. Orthographic: the mean of
+    ``y - (R X)_xy`` in image-plane units (Eq. 5's min over t) and ``t_z = ortho_distance``.
+    Differentiable in X and R.
+
+    Args:
+        X: (B, 3, H', W') viewpoint-free points; R: (B, 3, 3).
+        mask: (B, 1, H', W') bool at map resolution, foreground in every sample.
+        K: (B, 3, 3) intrinsics in input pixels; image_size: (H, W) of the input.
+
+    Returns:
+        (B, 3).
+    """
+    B, _, Hp, Wp = X.shape
+    w = flatten_map(mask)[..., 0].to(X.dtype)  # (B, N)
+    y = map_pixel_centres((Hp, Wp), image_size, X.dtype, X.device).expand(B, -1, -1)  # (B, N, 2)
+    X_rot = flatten_map(X) @ R.transpose(1, 2)  # (B, N, 3)
+    if camera_model == "perspective":
+        return geometry.perspective_translation(X_rot, geometry.pixel_rays(y, K), w)
+    t = geometry.orthographic_translation(X_rot, geometry.unproject_orthographic(y, K), w)
+    return t + torch.tensor([0.0, 0.0, ortho_distance], dtype=t.dtype, device=t.device)
+
+
+class C3DM(nn.Module):
+    """Canonical 3D Deformer Map (Sec. 3.1): Phi, the global heads, B and C.
+
+    Args:
+        config: a ``C3DMConfig``.
+
+    Attributes:
+        history: one dict of weighted loss terms per training step (``minic3dm.train``).
+    """
+
+    def __init__(self, config: C3DMConfig):
+        super().__init__()
+        self.config = config
+        self.backbone = Backbone(config.widths, config.fused_channels)
+        self.phi = CanonicalMapHead(config.fused_channels, config.phi_hidden)
+        # The global heads read the whole last-stage map (H/16 x W/16 x widths[-1]), flattened,
+        # not the backbone's spatial mean: after GroupNorm that mean hardly varies between
+        # images. Measured on rotation-only training, 2000 car images: from the mean, no
+        # progress (~90 deg mean error) in 300-600 steps at every lr and batch size tried;
+        # from the flattened map, ~10 deg median error after ~1800 steps at lr 3e-4. The hook
+        # keeps the last stage's output of each pass (nets.Backbone returns only the mean).
+        self._last_stage: torch.Tensor | None = None
+        self.backbone.stages[-1].register_forward_hook(self._keep_last_stage)
+        pooled_features = config.widths[-1] * (config.image_size // 16) ** 2
+        self.heads = GlobalHeads(pooled_features, config.D, config.D_beta, config.head_hidden)
+        self.B = BasisMLP(config.D, config.mlp_hidden)
+        self.C = TextureMLP(config.D_beta, config.mlp_hidden)
+        self.history: list[dict[str, float]] = []  # per-step loss terms, filled by minic3dm.train
+
+    def _keep_last_stage(self, module: nn.Module, inputs, output: torch.Tensor) -> None:
+        self._last_stage = output  # (B, widths[-1], H/16, W/16)
+
+    def _camera(self, camera: CameraSpec | None, B: int, like: torch.Tensor) -> tuple[str, torch.Tensor]:
+        camera = self.config.camera if camera is None else camera
+        if not isinstance(camera, CameraSpec):
+            raise ValueError(f"camera must be a CameraSpec or None, got {type(camera).__name__}")
+        return camera.model, camera.batched(B, like)
+
+    def forward(self, images: torch.Tensor, masks: torch.Tensor, camera: CameraSpec | None = None) -> C3DMOutput:
+        """Eqs. (1-2) for every mask pixel.
+
+        Args:
+            images: (B, 3, H, W) in [0, 1], H = W = ``config.image_size``.
+            masks: (B, 1, H, W) bool; every sample needs foreground.
+            camera: the camera of the images; None uses the one in ``config``.
+
+        Returns:
+            C3DMOutput (maps at H' = H/2).
+        """
+        check_images_masks(images, masks)
+        H, W = images.shape[-2:]
+        if (H, W) != (self.config.image_size,) * 2:
+            raise ValueError(f"images must be {self.config.image_size} x {self.config.image_size}, got {H} x {W}")
+        B = images.shape[0]
+        camera_model, K = self._camera(camera, B, images)
+        fused, _ = self.backbone(images, masks)  # (B, Cf, H', W'); the mean-pooled vector is unused
+        kappa = self.phi(fused)  # (B, 3, H', W')
+        mask = check_masks(masks, B, tuple(kappa.shape[-2:]))  # (B, 1, H', W')
+        alpha, beta, R = self.heads(self._last_stage.flatten(1))
+        basis = self.B(kappa)  # (B, 3, D+1, H', W')
+        X = deform(basis, alpha)  # (B, 3, H', W'), Eq. (1)
+        t = solve_translation(X, R, mask, K, camera_model, (H, W), self.config.ortho_distance)
+        points = torch.einsum("bij,bjhw->bihw", R, X) + t[:, :, None, None]  # Eq. (2)
+        depth = points[:, 2:3] * mask
+        return C3DMOutput(kappa=kappa, basis=basis, alpha=alpha, beta=beta, R=R, t=t, X=X, points=points,
+                          depth=depth, mask=mask, K=K, camera_model=camera_model)
+
+    @torch.no_grad()
+    def reconstruct(self, images: torch.Tensor, masks: torch.Tensor,
+                    intrinsics: torch.Tensor | None = None) -> C3DMOutput:
+        """Dense 3D reconstruction of each image (Sec. 4 "Benchmarks", the depth map).
+
+        Runs in eval mode without gradients, with the camera model stored in the config.
+
+        Args:
+            images: (B, 3, H, W); masks: (B, 1, H, W) bool.
+            intrinsics: optional (3, 3) or (B, 3, 3) K overriding the stored one.
+
+        Returns:
+            C3DMOutput; the fields of interest are ``points`` (B, 3, H', W') camera frame,
+            ``depth`` (B, 1, H', W'), ``kappa`` (B, 3, H', W'), ``alpha``, ``R``, ``t``.
+        """
+        camera = None if intrinsics is None else CameraSpec(self.config.camera_model, intrinsics)
+        was_training = self.training
+        self.eval()
+        try:
+            return self(images, masks, camera)
+        finally:
+            self.train(was_training)
+
+    def full_shape(self, alpha: torch.Tensor, R: torch.Tensor, kappa_bank: torch.Tensor,
+                   t: torch.Tensor | None = None) -> torch.Tensor:
+        """The 360 deg point cloud ``{R B(kappa) [1; alpha] (+ t) : kappa in bank}`` (Sec. 4).
+
+        Args:
+            alpha: (B, D) shape codes; R: (B, 3, 3) rotations (pass identities for the
+                viewpoint-free shape).
+            kappa_bank: (M, 3) unit embeddings (``kappa_bank``), shared by the batch.
+            t: optional (B, 3); None leaves the cloud centred on the rotated shape.
+
+        Returns:
+            (B, M, 3) points.
+        """
+        B = alpha.shape[0] if isinstance(alpha, torch.Tensor) and alpha.dim() == 2 else None
+        if B is None or alpha.shape[1] != self.config.D:
+            raise ValueError(f"alpha must have shape (B, D) with D = {self.config.D}, got "
+                             f"{tuple(alpha.shape) if isinstance(alpha, torch.Tensor) else type(alpha).__name__}")
+        if not isinstance(R, torch.Tensor) or tuple(R.shape) != (B, 3, 3):
+            raise ValueError(f"R must have shape (B, 3, 3) with B = {B}")
+        if not isinstance(kappa_bank, torch.Tensor) or kappa_bank.dim() != 2 or kappa_bank.shape[1] != 3:
+            raise ValueError("kappa_bank must have shape (M, 3)")
+        if t is not None and (not isinstance(t, torch.Tensor) or tuple(t.shape) != (B, 3)):
+            raise ValueError(f"t must be None or have shape (B, 3) with B = {B}")
+        basis = self.B(kappa_bank)  # (M, 3, D+1)
+        X = deform(basis.expand(B, -1, -1, -1), alpha)  # (B, M, 3)
+        X = X @ R.transpose(1, 2)
+        return X if t is None else X + t[:, None]
+
+    @torch.no_grad()
+    def kappa_bank(self, images: torch.Tensor, masks: torch.Tensor, n: int,
+                   generator: torch.Generator | None = None) -> torch.Tensor:
+        """Embeddings sampled uniformly from the mask pixels of (training) images, for ``full_shape``.
+
+        The paper's bank holds 30k embeddings from random training images; a few thousand
+        cover the sphere densely enough at 64 x 64.
+
+        Args:
+            images: (B, 3, H, W); masks: (B, 1, H, W) bool; n: bank size, > 0.
+            generator: the random source (same state -> same bank).
+
+        Returns:
+            (n, 3) unit vectors.
+        """
+        if not isinstance(n, int) or n <= 0:
+            raise ValueError(f"n must be a positive int, got {n!r}")
+        out = self.reconstruct(images, masks)
+        kappa = flatten_map(out.kappa)[flatten_map(out.mask)[..., 0]]  # (P, 3) mask pixels
+        pick = torch.randint(kappa.shape[0], (n,), generator=generator)  # on the generator's (CPU) device
+        return kappa[pick.to(kappa.device)]
+
+    @torch.no_grad()
+    def texture_transfer(self, image_a: torch.Tensor, image_b: torch.Tensor, mask_a: torch.Tensor,
+                         mask_b: torch.Tensor) -> torch.Tensor:
+        """Sec. 4.1: ``I_C(y) = C(Phi_y(I_b); beta(I_a))``, the geometry of b with the texture of a.
+
+        ``C`` is an MLP on S^2, so it is evaluated at the full input resolution: b's canonical
+        map is upsampled bilinearly from H' to H and renormalised onto the sphere.
+
+        Args:
+            image_a, image_b: (B, 3, H, W); mask_a, mask_b: (B, 1, H, W) bool.
+
+        Returns:
+            (B, 3, H, W) in [0, 1], zero outside mask_b.
+        """
+        check_images_masks(image_b, mask_b)
+        if tuple(image_a.shape) != tuple(image_b.shape):
+            raise ValueError(f"image_a must have the shape of image_b {tuple(image_b.shape)}, "
+                             f"got {tuple(image_a.shape)}")
+        beta_a = self.reconstruct(image_a, mask_a).beta
+        kappa_b = self.reconstruct(image_b, mask_b).kappa
+        kappa_full = F.normalize(F.interpolate(kappa_b, size=image_b.shape[-2:], mode="bilinear",
+                                               align_corners=False), dim=1, eps=1e-8)
+        return self.C(kappa_full, beta_a) * mask_b
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Writes config + weights atomically (a temporary file, then ``os.replace``)."""
+        tmp = f"{os.fspath(path)}.tmp"
+        torch.save({"config": asdict(self.config), "state_dict": self.state_dict()}, tmp)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> "C3DM":
+        """The model written by ``save``."""
+        blob = torch.load(path, map_location=map_location, weights_only=True)
+        return cls.from_blob(blob)
+
+    @classmethod
+    def from_blob(cls, blob: dict) -> "C3DM":
+        """A model from ``{"config": dict, "state_dict": ...}`` (``save``'s format)."""
+        model = cls(C3DMConfig(**blob["config"]))
+        model.load_state_dict(blob["state_dict"])
+        return model

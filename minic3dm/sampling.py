@@ -1,0 +1,297 @@
+"""Batch construction of App. A ("Batch sampling"): inverse propensity over azimuth, other instances.
+
+Viewpoints in object-centric datasets are biased (birds are photographed from the side more
+than from the front), so C3DM samples image n with probability proportional to
+``1 / p(a(R*_n))``, where ``a`` is the azimuth of the teacher's rotation ``R*_n`` about the
+category's up axis and ``p`` a 16-bin histogram of those azimuths. Every bin that holds images
+then gets the same share of the batches.
+
+The up axis, exactly. ``R*`` maps the object frame to the camera frame, so ``R*^T e_y`` is the
+camera's vertical axis (image rows) seen in the object frame: for an upright camera that
+turns about the object it is the object's up axis, tilted by the elevation. We take the
+dominant eigenvector of the scatter ``sum_n (R*_n^T e_y)(R*_n^T e_y)^T`` (sign-free; it is
+the up axis as long as elevations stay below ~55 deg). The azimuth is the angle, about that
+axis, of the viewing direction ``R*_n^T e_z`` projected onto the horizontal plane. (App. A
+takes "an eigenvector of the rotation axes" of the ``R*_n``; the axes of the rotations
+themselves are the up axis only if the teacher's frame happens to have ``R = I`` at an
+upright view, which C3DPO's arbitrary canonical frame does not promise.)
+
+Appearance loss. Eq. (7) compares each image with the others of its batch; as on Freiburg
+Cars (App. E) those must be *different instances*. ``BatchSampler`` draws the B images of a
+batch from B distinct instances whenever the data has that many, and ``allowed_pairs``
+builds the ``(B, B)`` matrix the min-k loss uses to skip same-instance pairs.
+
+Pools. Training draws its batches from a ``TrainingPool``: samples (a sequence of sample
+dicts), their teacher targets ``alpha*``, ``R*`` and a ``BatchSampler`` over them. The pool is
+either the training set with the teacher's own fit, or (``fresh_pool``) samples newly rendered
+by a ``fresh_source`` with targets from ``teacher.predict`` on their keypoints.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import torch
+
+from minic3dm import geometry
+
+FRESH_SEED_BASE = 10**9
+"""Fresh pools are rendered with seeds from here up (``fresh_seed``); keep held-out sets
+below it so that they never coincide with a training pool."""
+REQUIRED_KEYS = ("image", "mask", "keypoints", "keypoint_visibility", "intrinsics", "camera")
+
+
+def _check_rotations(R: torch.Tensor) -> None:
+    if not isinstance(R, torch.Tensor) or R.dim() != 3 or tuple(R.shape[1:]) != (3, 3) or R.shape[0] == 0:
+        got = tuple(R.shape) if isinstance(R, torch.Tensor) else type(R).__name__
+        raise ValueError(f"R must have shape (N, 3, 3) with N >= 1, got {got}")
+    if not R.is_floating_point() or not torch.isfinite(R).all():
+        raise ValueError("R must be a finite floating-point tensor")
+
+
+def up_axis(R: torch.Tensor) -> torch.Tensor:
+    """The object's up axis: dominant eigenvector of the scatter of ``R_n^T e_y`` (see module).
+
+    Args:
+        R: (N, 3, 3) rotations, object to camera frame.
+
+    Returns:
+        (3,) unit vector in the object frame (float64), with the sign that makes it point
+        along the mean of ``R_n^T e_y``.
+    """
+    _check_rotations(R)
+    v = R[:, 1, :].double()  # (N, 3): row 1 of R is R^T e_y
+    scatter = v.T @ v  # (3, 3)
+    up = torch.linalg.eigh(scatter).eigenvectors[:, -1]  # eigh sorts eigenvalues ascending
+    return -up if (v @ up).sum() < 0 else up
+
+
+def azimuths(R: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
+    """Azimuth of each camera about ``up``: the angle of the horizontal part of ``R_n^T e_z``.
+
+    The zero direction is the object-frame axis least aligned with ``up``, made orthogonal
+    to it; the choice only shifts the histogram bins.
+
+    Args:
+        R: (N, 3, 3) rotations; up: (3,) unit vector.
+
+    Returns:
+        (N,) angles in [-pi, pi] (float64).
+    """
+    _check_rotations(R)
+    up = up.double()
+    e1 = torch.eye(3, dtype=torch.float64)[up.abs().argmin()]
+    e1 = e1 - (e1 @ up) * up
+    e1 = e1 / e1.norm()
+    e2 = torch.linalg.cross(up, e1, dim=0)
+    view = R[:, 2, :].double()  # (N, 3): row 2 of R is R^T e_z, the viewing direction
+    return torch.atan2(view @ e2, view @ e1)
+
+
+def inverse_propensity_weights(R: torch.Tensor, bins: int = 16) -> torch.Tensor:
+    """App. A: sampling weights ``1 / p(a(R_n))`` with p a ``bins``-bin azimuth histogram.
+
+    Args:
+        R: (N, 3, 3) teacher rotations R* of the training images.
+        bins: histogram bins over [-pi, pi). App. A: 16.
+
+    Returns:
+        (N,) float64 weights with mean 1 (each non-empty bin gets total weight N / n_nonempty).
+    """
+    if not isinstance(bins, int) or bins < 1:
+        raise ValueError(f"bins must be an int >= 1, got {bins!r}")
+    a = azimuths(R, up_axis(R))
+    index = ((a + math.pi) / (2 * math.pi) * bins).long().clamp(0, bins - 1)  # (N,)
+    p = torch.bincount(index, minlength=bins).double() / len(index)  # histogram density per bin
+    w = 1.0 / p[index]
+    return w / w.mean()
+
+
+def allowed_pairs(instance_ids: torch.Tensor) -> torch.Tensor:
+    """``allowed[i, j]``: images i and j show different instances (Eq. 7's comparison set).
+
+    Args:
+        instance_ids: (B,) integer ids.
+
+    Returns:
+        (B, B) bool, False on the diagonal and between images of one instance.
+    """
+    if not isinstance(instance_ids, torch.Tensor) or instance_ids.dim() != 1:
+        raise ValueError("instance_ids must be a 1-D tensor of shape (B,)")
+    return instance_ids[:, None] != instance_ids[None, :]
+
+
+class BatchSampler:
+    """Draws batches of indices: weighted (inverse propensity), distinct instances, seeded.
+
+    Each of the B images is drawn with probability proportional to its weight among the
+    images whose instance is not yet in the batch; if every instance is used, the remaining
+    images are drawn among those not yet in the batch (and ``allowed_pairs`` keeps the
+    same-instance pairs out of the appearance loss).
+
+    Args:
+        weights: (N,) positive sampling weights (``inverse_propensity_weights``, or ones).
+        instance_ids: (N,) integer instance ids, or None (every image its own instance).
+        batch_size: B <= N.
+        seed: seeds the sampler's own ``torch.Generator``.
+    """
+
+    def __init__(self, weights: torch.Tensor, instance_ids: torch.Tensor | None, batch_size: int, seed: int):
+        if not isinstance(weights, torch.Tensor) or weights.dim() != 1 or len(weights) == 0:
+            raise ValueError("weights must be a non-empty 1-D tensor of shape (N,)")
+        N = len(weights)
+        if not torch.isfinite(weights).all() or (weights <= 0).any():
+            raise ValueError("weights must be finite and > 0")
+        if instance_ids is None:
+            instance_ids = torch.arange(N)
+        if not isinstance(instance_ids, torch.Tensor) or tuple(instance_ids.shape) != (N,):
+            raise ValueError(f"instance_ids must have shape (N,) = ({N},)")
+        if not isinstance(batch_size, int) or not 1 <= batch_size <= N:
+            raise ValueError(f"batch_size must be an int in [1, {N}], got {batch_size!r}")
+        self.weights = weights.double()
+        self.instance_ids = instance_ids.long()
+        self.batch_size = batch_size
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def sample(self) -> torch.Tensor:
+        """(B,) int64 indices of one batch."""
+        free = self.weights.clone()  # weight of images whose instance is not in the batch
+        unused = self.weights.clone()  # weight of images not in the batch
+        chosen = []
+        for _ in range(self.batch_size):
+            pool = free if free.sum() > 0 else unused
+            i = int(torch.multinomial(pool, 1, generator=self.generator))
+            chosen.append(i)
+            free[self.instance_ids == self.instance_ids[i]] = 0
+            unused[i] = 0
+        return torch.tensor(chosen)
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+
+
+# ----------------------------------------------------------------------------- pools
+
+
+def check_samples(samples: Sequence[dict], name: str = "dataset") -> None:
+    """Raises ValueError naming the sample and key unless every sample has the keys
+    ``REQUIRED_KEYS`` with the shapes of ``minic3dm.train``'s docstring, one camera model, a
+    non-empty mask and its visible keypoints inside the image."""
+    if len(samples) == 0:
+        raise ValueError(f"{name} must hold at least one sample")
+    first = samples[0]
+    camera = first.get("camera")
+    H, W = first["image"].shape[-2:] if "image" in first else (None, None)
+    for n in range(len(samples)):
+        s = samples[n]
+        missing = [k for k in REQUIRED_KEYS if k not in s]
+        if missing:
+            raise ValueError(f"{name}[{n}] is missing keys {missing}")
+        if tuple(s["image"].shape) != (3, H, W) or not s["image"].is_floating_point():
+            raise ValueError(f"{name}[{n}]['image'] must be float (3, {H}, {W}), got {tuple(s['image'].shape)}")
+        if tuple(s["mask"].shape) != (1, H, W) or s["mask"].dtype != torch.bool:
+            raise ValueError(f"{name}[{n}]['mask'] must be bool (1, {H}, {W}), got {tuple(s['mask'].shape)}")
+        if not s["mask"].any():
+            raise ValueError(f"{name}[{n}]['mask'] has no foreground pixel")
+        kp, vis = s["keypoints"], s["keypoint_visibility"]
+        if kp.dim() != 2 or kp.shape[1] != 2 or tuple(vis.shape) != (kp.shape[0],) or vis.dtype != torch.bool:
+            raise ValueError(f"{name}[{n}]: keypoints must be (K, 2) and keypoint_visibility bool (K,), got "
+                             f"{tuple(kp.shape)} and {tuple(vis.shape)}")
+        inside = (kp[:, 0] >= 0) & (kp[:, 0] < W) & (kp[:, 1] >= 0) & (kp[:, 1] < H)
+        if (vis & ~inside).any():
+            raise ValueError(f"{name}[{n}]['keypoints']: visible keypoints must lie inside the image "
+                             f"(0 <= x < {W}, 0 <= y < {H})")
+        if s["camera"] != camera:
+            raise ValueError(f"{name}[{n}]['camera'] is {s['camera']!r}, but {name}[0] has {camera!r}")
+
+
+def collate(samples: Sequence[dict], indices: torch.Tensor, device: torch.device) -> dict:
+    """The batch of ``samples[indices]``: the tensors the loop needs, stacked, on ``device``."""
+    rows = [samples[int(i)] for i in indices]
+    batch = {k: torch.stack([r[k] for r in rows]).to(device)
+             for k in ("image", "mask", "keypoints", "keypoint_visibility", "intrinsics")}
+    batch["intrinsics"] = batch["intrinsics"].float()
+    batch["camera"] = rows[0]["camera"]
+    return batch
+
+
+def instance_ids(samples: Sequence[dict]) -> torch.Tensor:
+    """(N,) the samples' ``instance_id`` (each sample its own instance where absent)."""
+    return torch.tensor([int(s["instance_id"]) if "instance_id" in s else -1 - n for n, s in enumerate(samples)])
+
+
+def teacher_predict(teacher, keypoints: torch.Tensor, visibility: torch.Tensor, K: torch.Tensor,
+                    camera_model: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """alpha* (N, D) and R* (N, 3, 3) for new keypoints (N, K, 2) in pixels, from ``teacher.predict``.
+
+    The keypoints are given in the teacher's input units: orthographic teachers are fitted on
+    image-plane coordinates in canonical units (``geometry.unproject_orthographic``),
+    perspective ones on pixels with the intrinsics K (N, 3, 3).
+    """
+    if camera_model == "orthographic":
+        result = teacher.predict(geometry.unproject_orthographic(keypoints, K), visibility)
+    else:
+        result = teacher.predict(keypoints, visibility, intrinsics=K)
+    return result.alpha.detach().float().cpu(), result.R.detach().float().cpu()
+
+
+def synthetic_source(category, image_size: int = 64, **options) -> Callable[[int, int], Sequence[dict]]:
+    """A ``fresh_source`` rendering new samples of a ``data_synth`` category (name or Category).
+
+    ``source(n, seed)`` returns ``data_synth.make_dataset(category, n, seed, image_size,
+    **options)``: n new instances, one image each.
+    """
+    from data_synth import make_dataset  # the synthetic world is needed only by this source
+
+    def source(n: int, seed: int) -> Sequence[dict]:
+        return make_dataset(category, n, seed, image_size=image_size, progress=False, **options)
+
+    return source
+
+
+class TrainingPool:
+    """The samples being trained on, their teacher targets, and a ``BatchSampler`` over them.
+
+    Args:
+        samples: sequence of N sample dicts (``check_samples``).
+        alpha_star: (N, D) and R_star: (N, 3, 3), the teacher targets of the samples.
+        batch_size: B; seed: seeds the sampler.
+        inverse_propensity: weight by ``inverse_propensity_weights(R_star, bins)``; else uniform.
+        bins: azimuth histogram bins (App. A: 16).
+    """
+
+    def __init__(self, samples: Sequence[dict], alpha_star: torch.Tensor, R_star: torch.Tensor, batch_size: int,
+                 seed: int, inverse_propensity: bool = True, bins: int = 16):
+        self.samples, self.alpha_star, self.R_star = samples, alpha_star, R_star
+        weights = (inverse_propensity_weights(R_star, bins) if inverse_propensity
+                   else torch.ones(len(samples), dtype=torch.float64))
+        self.ids = instance_ids(samples)
+        self.sampler = BatchSampler(weights, self.ids, batch_size, seed)
+
+
+def fresh_seed(run_seed: int, refresh: int) -> int:
+    """The render seed of fresh pool number ``refresh`` of a run seeded ``run_seed``."""
+    return FRESH_SEED_BASE + 100_000 * run_seed + refresh
+
+
+def fresh_pool(source: Callable[[int, int], Sequence[dict]], n: int, seed: int, teacher, camera: str,
+               **pool_options) -> TrainingPool:
+    """A pool of ``n`` samples rendered by ``source(n, seed)``, targets from ``teacher.predict``.
+
+    Args:
+        source: the renderer (``synthetic_source``); n: pool size; seed: its seed.
+        teacher: a fitted teacher with ``predict``; camera: the expected camera model.
+        **pool_options: ``batch_size``, ``inverse_propensity``, ``bins`` of ``TrainingPool``.
+    """
+    samples = source(n, seed)
+    check_samples(samples, "fresh_source(...)")
+    if samples[0]["camera"] != camera:
+        raise ValueError(f"fresh_source renders camera {samples[0]['camera']!r}, the dataset has {camera!r}")
+    kp = torch.stack([s["keypoints"] for s in samples])
+    vis = torch.stack([s["keypoint_visibility"] for s in samples])
+    K = torch.stack([s["intrinsics"] for s in samples]).to(kp.dtype)
+    alpha_star, R_star = teacher_predict(teacher, kp, vis, K, camera)
+    return TrainingPool(samples, alpha_star, R_star, seed=seed, **pool_options)

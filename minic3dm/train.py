@@ -1,0 +1,290 @@
+"""Training C3DM (Sec. 3.2, App. A, F): one readable loop over the weighted losses of Eq. (19).
+
+``train_c3dm(dataset, teacher, config)`` fits a ``C3DM`` to images, masks and sparse
+keypoints, supervised by an NR-SFM teacher (the ``fit_c3dpo`` result): per step it
+
+1. draws a batch of B images (``minic3dm.sampling``: inverse propensity over the teacher's
+   azimuth, distinct instances),
+2. runs the model (``C3DM.forward``: kappa, basis, alpha, beta, R, closed-form t),
+3. computes every loss of non-zero weight (``loss_terms``) and their total (Eq. 19),
+4. takes one optimiser step, logs the weighted terms, and checkpoints every so often.
+
+Data. ``dataset`` is any sequence of sample dicts (``data_synth.make_dataset`` or your own
+data in the same format) with at least ``image`` (3, H, W) float in [0, 1], ``mask``
+(1, H, W) bool, ``keypoints`` (K, 2) pixels, ``keypoint_visibility`` (K,) bool,
+``intrinsics`` (3, 3), ``camera`` (model name) and optionally ``instance_id``. The teacher is
+aligned with it: ``teacher.alpha[i]``, ``teacher.R[i]`` belong to ``dataset[i]``, and
+``teacher.basis`` (D+1, K, 3) is the basis B* at the K keypoints.
+
+Fresh samples. A fixed training set of a few thousand images overfits at CPU scale. When
+the data come from a renderer, pass ``fresh_source(n, seed) -> sequence of samples`` and set
+``TrainConfig.fresh_pool``: the training pool is then replaced every ``fresh_every`` steps by
+``fresh_pool`` newly rendered samples (seeded by the run seed and the refresh count), whose
+teacher targets come from ``teacher.predict`` on their keypoints; ``dataset`` is used only to
+check the format. ``minic3dm.sampling.synthetic_source`` builds such a source from a
+``data_synth`` category.
+
+History. ``model.history`` is a list with one dict per step: the weighted value of each term
+(keys of ``losses.TERMS``) and ``"total"``. It is saved in checkpoints, not by ``model.save``.
+
+Deviations from the paper: Adam (lr 3e-4, cosine decay) instead of SGD with momentum
+(lr 1e-3, divided on plateaus), because a few minutes of CPU training cannot afford SGD's
+slow start; ``optimiser="sgd"`` gives App. A's optimiser.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Sequence
+
+import torch
+from tqdm.auto import tqdm
+
+from minic3dm.checkpoint import load_checkpoint, save_checkpoint
+from minic3dm.features import FilterBankFeatures, PhotometricFeatures
+from minic3dm.losses import (LossWeights, emb_align_loss, mask_loss, min_k_perceptual_loss, prior_loss,
+                             ray_projection_loss, reprojection_loss, sample_sphere, texture_loss, total_loss)
+from minic3dm.model import C3DM, C3DMConfig, C3DMOutput, CameraSpec
+from minic3dm.sampling import TrainingPool, allowed_pairs, check_samples, collate, fresh_pool, fresh_seed
+
+
+@dataclass
+class TrainConfig:
+    """Training settings (App. A and F values where the paper gives them).
+
+    Attributes:
+        batch_size: images per batch. App. A: 10.
+        lr: (peak) learning rate. App. A: 1e-3 with SGD. Ours: 3e-4 with Adam (with 1e-3 and
+            batches of 10 the rotation head did not learn; measured on cars).
+        optimiser: ``"adam"`` (ours, see the module docstring) or ``"sgd"`` (momentum 0.9).
+        lr_schedule: ``"cosine"`` (ours: decay from ``lr`` to 0 over the run; the run's
+            progress is the larger of ``step / max_steps`` and ``elapsed / max_minutes``) or
+            ``"constant"``. App. A divides by 10 on plateaus, which a few minutes never reach.
+        max_steps: stop after this many steps in total (counting resumed ones); None: no limit.
+        max_minutes: stop after this much wall-clock time in this call; None: no limit.
+            At least one of the two limits must be set.
+        seed: seeds the model initialisation, the batch sampler, the sphere samples of the
+            mask loss and the fresh pools. Same seed, same numbers.
+        weights: loss weights and thresholds (``LossWeights``); a zero weight switches its
+            term off. ``weights.k`` is the k of the min-k loss (App. A: 6).
+        features: ``"filterbank"`` (the download-free perceptual features) or
+            ``"photometric"`` (raw colours) for the appearance losses.
+        inverse_propensity: sample by the inverse azimuth propensity (App. A); False: uniform.
+        azimuth_bins: bins of the azimuth histogram. App. A: 16.
+        fresh_pool: samples rendered by the ``fresh_source`` per refresh (0: train on
+            ``dataset`` as given).
+        fresh_every: steps between refreshes of the fresh pool.
+        device: where to train (``"cpu"``, ``"cuda"``, ...).
+        checkpoint_path: where checkpoints go (None: none). If the file exists when training
+            starts, training resumes from it.
+        checkpoint_every: steps between checkpoints (one is also written at the end).
+        model: the network sizes; None takes D from the teacher and the image size and
+            camera from the data, with the other ``C3DMConfig`` defaults.
+        progress: show a tqdm progress bar.
+    """
+
+    batch_size: int = 10
+    lr: float = 3e-4
+    optimiser: str = "adam"
+    lr_schedule: str = "cosine"
+    max_steps: int | None = 1000
+    max_minutes: float | None = None
+    seed: int = 0
+    weights: LossWeights = field(default_factory=LossWeights)
+    features: str = "filterbank"
+    inverse_propensity: bool = True
+    azimuth_bins: int = 16
+    fresh_pool: int = 0
+    fresh_every: int = 20
+    device: str = "cpu"
+    checkpoint_path: str | None = None
+    checkpoint_every: int = 100
+    model: C3DMConfig | None = None
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.max_steps is None and self.max_minutes is None:
+            raise ValueError("max_steps and max_minutes must not both be None (training would not stop)")
+        if self.optimiser not in ("adam", "sgd"):
+            raise ValueError(f"optimiser must be 'adam' or 'sgd', got {self.optimiser!r}")
+        if self.lr_schedule not in ("cosine", "constant"):
+            raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
+        if self.features not in ("filterbank", "photometric"):
+            raise ValueError(f"features must be 'filterbank' or 'photometric', got {self.features!r}")
+        for name in ("batch_size", "fresh_every", "checkpoint_every", "azimuth_bins"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
+        if not (isinstance(self.fresh_pool, int) and self.fresh_pool >= 0):
+            raise ValueError(f"fresh_pool must be an int >= 0, got {self.fresh_pool!r}")
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tensor, R_star: torch.Tensor,
+               basis_star: torch.Tensor, weights: LossWeights, extractor, allowed: torch.Tensor,
+               generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Every term of Eq. (19) whose weight is non-zero, unweighted, keyed by ``losses.TERMS``.
+
+    Args:
+        model: the C3DM (its B and C networks are needed by the mask and texture losses).
+        out: ``model(images, masks, camera)`` on the batch.
+        batch: the collated batch (``collate``).
+        alpha_star: (B, D) and R_star: (B, 3, 3), the teacher targets of the batch.
+        basis_star: (K, 3, D+1) the teacher basis at the keypoints, layout of ``out.basis``.
+        weights: LossWeights; extractor: feature extractor of the appearance losses.
+        allowed: (B, B) bool, which images the min-k loss may compare.
+        generator: source of the mask loss's sphere samples.
+    """
+    images, masks, K, cam = batch["image"], batch["mask"], out.K, out.camera_model
+    B = images.shape[0]
+    w = weights.term_weights(cam)
+    terms = {}
+    if w["pr"]:
+        terms["pr"] = prior_loss(out.basis, out.alpha, out.R, batch["keypoints"], batch["keypoint_visibility"],
+                                 basis_star.expand(B, -1, -1, -1), alpha_star, R_star, tuple(images.shape[-2:]),
+                                 weights.w_alpha, weights.w_R, weights.eps_pr)
+    if w["repro"]:
+        terms["repro"] = (ray_projection_loss(out.X, out.R, masks, K, weights.eps_ray) if cam == "perspective"
+                          else reprojection_loss(out.X, out.R, masks, K, weights.eps_repro)).loss
+    if w["percep"]:
+        terms["percep"] = min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
+                                                weights.k, weights.eps_percep, allowed)
+    if w["emb_align"]:
+        terms["emb_align"] = emb_align_loss(out.kappa, out.R, masks)
+    if w["mask"]:
+        kappa_s = sample_sphere(weights.mask_samples, generator).to(images.device)
+        terms["mask"] = mask_loss(model.B(kappa_s), out.alpha, out.R, out.t, masks, K, cam, weights.mask_radius)
+    if w["tex"]:
+        terms["tex"] = texture_loss(model.C, out.kappa, out.beta, images, masks, extractor, weights.w_tex_photo,
+                                    weights.w_tex_percep, weights.eps_photo, weights.eps_percep)
+    return terms
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def _build_model(config: TrainConfig, sample: dict, D: int) -> C3DM:
+    if config.model is None:
+        model_config = C3DMConfig(D=D, image_size=int(sample["image"].shape[-1]), camera_model=sample["camera"],
+                                  intrinsics=tuple(map(tuple, sample["intrinsics"].tolist())))
+    else:
+        model_config = config.model
+    if model_config.D != D:
+        raise ValueError(f"config.model.D is {model_config.D}, but the teacher has D = {D} basis vectors")
+    with torch.random.fork_rng(devices=[]):  # seeded initialisation without touching the global RNG
+        torch.manual_seed(config.seed)
+        return C3DM(model_config)
+
+
+def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
+               fresh_source: Callable[[int, int], Sequence[dict]] | None = None) -> C3DM:
+    """Trains C3DM on ``dataset`` under ``teacher`` (see the module docstring).
+
+    Args:
+        dataset: sequence of N sample dicts.
+        teacher: the ``fit_c3dpo`` result on the dataset's keypoints: ``basis`` (D+1, K, 3),
+            ``alpha`` (N, D), ``R`` (N, 3, 3), and ``predict`` if ``fresh_source`` is given.
+        config: TrainConfig.
+        fresh_source: optional ``(n, seed) -> samples`` renderer (``sampling.synthetic_source``).
+
+    Returns:
+        The trained C3DM (on ``config.device``, in train mode) with ``model.history``.
+    """
+    check_samples(dataset)
+    camera = dataset[0]["camera"]
+    basis = torch.as_tensor(teacher.basis).detach().float()
+    if basis.dim() != 3 or basis.shape[2] != 3 or basis.shape[1] != dataset[0]["keypoints"].shape[0]:
+        raise ValueError(f"teacher.basis must have shape (D+1, K, 3) with K = {dataset[0]['keypoints'].shape[0]} "
+                         f"keypoints, got {tuple(basis.shape)}")
+    D = basis.shape[0] - 1
+    fresh = config.fresh_pool > 0
+    if fresh and fresh_source is None:
+        raise ValueError("config.fresh_pool > 0 needs a fresh_source (e.g. synthetic_source(category))")
+    if not fresh:
+        alpha_star, R_star = torch.as_tensor(teacher.alpha).float(), torch.as_tensor(teacher.R).float()
+        if tuple(alpha_star.shape) != (len(dataset), D) or tuple(R_star.shape) != (len(dataset), 3, 3):
+            raise ValueError(f"teacher.alpha and teacher.R must have shapes ({len(dataset)}, {D}) and "
+                             f"({len(dataset)}, 3, 3) (one per sample), got {tuple(alpha_star.shape)} and "
+                             f"{tuple(R_star.shape)}")
+    if config.batch_size < 2 and config.weights.w_percep:
+        raise ValueError("batch_size must be >= 2 for the min-k perceptual loss (w_percep > 0)")
+
+    device = torch.device(config.device)
+    model = _build_model(config, dataset[0], D).to(device)
+    params = model.parameters()
+    optimiser = (torch.optim.Adam(params, lr=config.lr) if config.optimiser == "adam"
+                 else torch.optim.SGD(params, lr=config.lr, momentum=0.9))
+    extractor = (FilterBankFeatures() if config.features == "filterbank" else PhotometricFeatures()).to(device)
+    sphere_generator = torch.Generator().manual_seed(config.seed + 1)
+    basis_star = basis.permute(1, 2, 0).contiguous().to(device)  # (K, 3, D+1)
+    step, refresh = 0, -1
+
+    pool_options = dict(batch_size=config.batch_size, inverse_propensity=config.inverse_propensity,
+                        bins=config.azimuth_bins)
+    pool = None
+    if not fresh:
+        pool = TrainingPool(dataset, alpha_star, R_star, seed=config.seed + 2, **pool_options)
+        if config.weights.w_percep and len(set(pool.ids.tolist())) < 2:
+            raise ValueError("dataset must hold at least two instances for the min-k perceptual loss")
+
+    if config.checkpoint_path and os.path.exists(config.checkpoint_path):
+        state = load_checkpoint(config.checkpoint_path)
+        model.load_state_dict(state["model"]["state_dict"])
+        optimiser.load_state_dict(state["optimiser"])
+        sphere_generator.set_state(state["sphere_generator"])
+        step, refresh, model.history = state["step"], state["refresh"], state["history"]
+        if fresh and refresh >= 0:
+            pool = fresh_pool(fresh_source, config.fresh_pool, fresh_seed(config.seed, refresh), teacher, camera,
+                              **pool_options)
+        pool.sampler.load_state_dict(state["sampler"])
+
+    def checkpoint():
+        if config.checkpoint_path:
+            save_checkpoint(config.checkpoint_path, {
+                "model": {"config": asdict(model.config), "state_dict": model.state_dict()},
+                "optimiser": optimiser.state_dict(), "sampler": pool.sampler.state_dict(),
+                "sphere_generator": sphere_generator.get_state(), "step": step, "refresh": refresh,
+                "history": model.history})
+
+    def progress() -> float:
+        """Fraction of the run done: by steps, or by this call's wall-clock budget."""
+        done = 0.0 if config.max_steps is None else step / config.max_steps
+        if config.max_minutes is not None:
+            done = max(done, (time.monotonic() - start_time) / (60 * config.max_minutes))
+        return min(done, 1.0)
+
+    start_time = time.monotonic()
+    bar = tqdm(total=config.max_steps, initial=step, disable=not config.progress, desc="C3DM")
+    model.train()
+    while config.max_steps is None or step < config.max_steps:
+        if config.max_minutes is not None and time.monotonic() - start_time > 60 * config.max_minutes:
+            break
+        if fresh and step // config.fresh_every != refresh:
+            refresh = step // config.fresh_every
+            pool = fresh_pool(fresh_source, config.fresh_pool, fresh_seed(config.seed, refresh), teacher, camera,
+                              **pool_options)
+        if config.lr_schedule == "cosine":
+            for group in optimiser.param_groups:
+                group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * progress()))
+        idx = pool.sampler.sample()
+        batch = collate(pool.samples, idx, device)
+        out = model(batch["image"], batch["mask"], CameraSpec(camera, batch["intrinsics"]))
+        terms = loss_terms(model, out, batch, pool.alpha_star[idx].to(device), pool.R_star[idx].to(device),
+                           basis_star, config.weights, extractor, allowed_pairs(pool.ids[idx]).to(device),
+                           sphere_generator)
+        total, logged = total_loss(terms, config.weights, camera)
+        optimiser.zero_grad(set_to_none=True)
+        total.backward()
+        optimiser.step()
+        step += 1
+        model.history.append({**logged, "total": float(total.detach())})
+        bar.update(1)
+        bar.set_postfix(loss=f"{model.history[-1]['total']:.4f}")
+        if step % config.checkpoint_every == 0:
+            checkpoint()
+    bar.close()
+    checkpoint()
+    return model

@@ -1,0 +1,179 @@
+"""Tests of minic3dm.train and minic3dm.sampling: the loop learns, is seeded and resumes exactly,
+rejects bad data, and builds batches as App. A says (inverse propensity, other instances)."""
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from data_synth import get_category, make_dataset, view_rotation
+from minic3dm.losses import LossWeights
+from minic3dm.model import C3DMConfig
+from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo
+from minic3dm.sampling import (BatchSampler, allowed_pairs, azimuths, check_samples, inverse_propensity_weights,
+                               synthetic_source, up_axis)
+from minic3dm.train import TrainConfig, train_c3dm
+
+TINY = dict(widths=(8, 16, 16, 16), fused_channels=8, head_hidden=16, mlp_hidden=16, D_beta=4)
+
+
+def tiny_config(data, D, **overrides):
+    sample = data[0]
+    model = C3DMConfig(D=D, image_size=32, camera_model=sample["camera"],
+                       intrinsics=tuple(map(tuple, sample["intrinsics"].tolist())), **TINY)
+    settings = dict(batch_size=4, max_steps=4, lr=1e-3, lr_schedule="constant", seed=0, model=model, progress=False,
+                    weights=LossWeights(mask_samples=100))
+    return TrainConfig(**{**settings, **overrides})
+
+
+def ground_truth_teacher(category, data):
+    """The teacher an exact NR-SFM would give: the category's basis at the keypoints, true alpha, R."""
+    X0 = category.template_mesh()[0]
+    fields = category.deformation_fields  # (V, D, 3)
+    mean = category.keypoints_on(X0)
+    basis = torch.stack([mean] + [category.keypoints_on(X0 + fields[:, d]) - mean for d in range(fields.shape[1])])
+    return SimpleNamespace(basis=basis, alpha=torch.from_numpy(data.arrays["alpha"]),
+                           R=torch.from_numpy(data.arrays["R"]))
+
+
+@pytest.fixture(scope="module")
+def car():
+    category = get_category("car")
+    data = make_dataset(category, 12, seed=3, image_size=32, n_instances=6)
+    return SimpleNamespace(category=category, data=data, teacher=ground_truth_teacher(category, data))
+
+
+@pytest.fixture(scope="module")
+def trained(car):
+    """A tiny model after 50 steps on 12 car images with the ground-truth teacher."""
+    return train_c3dm(car.data, car.teacher, tiny_config(car.data, D=5, max_steps=50, lr=3e-3))
+
+
+def test_total_loss_decreases_over_50_iterations(trained):
+    totals = [h["total"] for h in trained.history]
+    priors = [h["pr"] for h in trained.history]
+    assert len(totals) == 50 and all(math.isfinite(v) for v in totals)
+    first, last = np.mean(totals[:10]), np.mean(totals[-10:])
+    assert last < first - 0.25 * abs(first), (first, last)
+    assert np.mean(priors[-10:]) < 0.85 * np.mean(priors[:10])  # the supervised term is learned, too
+
+
+def test_trained_tiny_model_reconstructs_with_documented_shapes(trained, car):
+    images = torch.stack([car.data[i]["image"] for i in range(3)])
+    masks = torch.stack([car.data[i]["mask"] for i in range(3)])
+    out = trained.reconstruct(images, masks)
+    for name, shape in dict(points=(3, 3, 16, 16), depth=(3, 1, 16, 16), kappa=(3, 3, 16, 16), alpha=(3, 5),
+                            R=(3, 3, 3), t=(3, 3)).items():
+        value = getattr(out, name)
+        assert tuple(value.shape) == shape, name
+        assert torch.isfinite(value).all(), name
+
+
+def test_same_seed_same_numbers_and_resume_continues_exactly(car, tmp_path):
+    straight = train_c3dm(car.data, car.teacher, tiny_config(car.data, 5, max_steps=6,
+                                                             checkpoint_path=str(tmp_path / "a.pt")))
+    again = train_c3dm(car.data, car.teacher, tiny_config(car.data, 5, max_steps=6))
+    other_seed = train_c3dm(car.data, car.teacher, tiny_config(car.data, 5, max_steps=6, seed=1))
+    resumed_path = str(tmp_path / "b.pt")
+    train_c3dm(car.data, car.teacher, tiny_config(car.data, 5, max_steps=3, checkpoint_path=resumed_path))
+    resumed = train_c3dm(car.data, car.teacher, tiny_config(car.data, 5, max_steps=6, checkpoint_path=resumed_path))
+    assert straight.history == again.history
+    assert straight.history != other_seed.history
+    assert resumed.history == straight.history
+    for name, value in straight.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[name]), name
+    assert not (tmp_path / "b.pt.tmp").exists()
+
+
+def test_fresh_pools_with_a_c3dpo_teacher_resume_exactly(tmp_path):
+    """Fresh samples rendered every 2 steps, teacher targets from C3DPO's predict (orthographic)."""
+    category = get_category("sphere")
+    data = make_dataset(category, 16, seed=5, image_size=32)
+    K = torch.from_numpy(data.arrays["intrinsics"])
+    kp = torch.from_numpy(data.arrays["keypoints"])
+    teacher = fit_c3dpo((kp - K[:, None, :2, 2]) / K[:, None, [0], [0]], torch.from_numpy(
+        data.arrays["keypoint_visibility"]), config=C3DPOConfig(n_basis=1, hidden=16, n_layers=1, n_steps=20,
+                                                                batch_size=16, n_refine_steps=10), progress=False)
+    source = synthetic_source(category, image_size=32)
+    config = lambda steps, path: tiny_config(data, 1, max_steps=steps, fresh_pool=6, fresh_every=2,
+                                             checkpoint_path=str(path))
+    straight = train_c3dm(data, teacher, config(5, tmp_path / "a.pt"), fresh_source=source)
+    train_c3dm(data, teacher, config(3, tmp_path / "b.pt"), fresh_source=source)
+    resumed = train_c3dm(data, teacher, config(5, tmp_path / "b.pt"), fresh_source=source)
+    assert len(straight.history) == 5 and resumed.history == straight.history
+    for name, value in straight.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[name]), name
+
+
+def test_bad_inputs_raise_named_errors(car):
+    data, teacher = car.data, car.teacher
+    samples = [data[i] for i in range(4)]
+    outside = [dict(s) for s in samples]
+    outside[1]["keypoints"] = outside[1]["keypoints"].clone()
+    outside[1]["keypoints"][outside[1]["keypoint_visibility"].nonzero()[0, 0], 0] = 40.0  # x >= W = 32
+    with pytest.raises(ValueError, match=r"dataset\[1\]\['keypoints'\].*inside the image"):
+        check_samples(outside)
+    empty = [dict(s) for s in samples]
+    empty[2]["mask"] = torch.zeros_like(empty[2]["mask"])
+    with pytest.raises(ValueError, match=r"dataset\[2\]\['mask'\] has no foreground"):
+        train_c3dm(empty, teacher, tiny_config(data, 5))
+    short = SimpleNamespace(basis=teacher.basis, alpha=teacher.alpha[:5], R=teacher.R[:5])
+    with pytest.raises(ValueError, match="one per sample"):  # mismatched sizes: teacher vs dataset
+        train_c3dm(data, short, tiny_config(data, 5))
+    with pytest.raises(ValueError, match="teacher has D = 5"):
+        train_c3dm(data, teacher, tiny_config(data, 3))
+    with pytest.raises(ValueError, match="must not both be None"):
+        TrainConfig(max_steps=None, max_minutes=None)
+
+
+def skewed_rotations(n, seed):
+    """Views of a bird-like bias (side views 19x as likely as front and back views), small
+    elevation and roll, expressed in a teacher frame rotated arbitrarily from the object's."""
+    rng = np.random.default_rng(seed)
+    azimuth = []
+    while len(azimuth) < n:  # rejection sampling from p(a) ~ 1 - 0.9 cos(2a)
+        a = rng.uniform(-math.pi, math.pi)
+        if rng.uniform(0, 1.9) < 1 - 0.9 * math.cos(2 * a):
+            azimuth.append(a)
+    azimuth = torch.tensor(azimuth)
+    R = view_rotation(azimuth, torch.tensor(rng.uniform(0, 0.3, n)), torch.tensor(rng.uniform(-0.05, 0.05, n)))
+    frame = torch.linalg.qr(torch.tensor(rng.standard_normal((3, 3)))).Q
+    frame = frame * torch.linalg.det(frame)  # a proper rotation: teacher frame = frame @ object frame
+    return azimuth, (R @ frame.T).float(), frame
+
+
+def test_up_axis_is_the_object_vertical_in_the_teacher_frame():
+    _, R, frame = skewed_rotations(2000, seed=0)
+    true_up = frame[:, 1]  # the object's y axis (vertical), seen in the teacher frame
+    assert abs(float(up_axis(R) @ true_up)) > math.cos(math.radians(3))
+
+
+def test_inverse_propensity_weights_flatten_a_skewed_azimuth_histogram():
+    azimuth, R, _ = skewed_rotations(4000, seed=1)
+    weights = inverse_propensity_weights(R, bins=16)
+    g = torch.Generator().manual_seed(0)
+    drawn = torch.multinomial(weights, 40000, replacement=True, generator=g)
+    bins = lambda a: torch.bincount(((a + math.pi) / (2 * math.pi) * 8).long().clamp(0, 7), minlength=8).double()
+    before = bins(azimuth)  # 8 bins of the TRUE azimuth, not the sampler's own estimate
+    after = bins(azimuth[drawn])
+    assert before.max() / before.min() > 3.5  # the data are skewed ...
+    assert after.max() / after.min() < 1.25  # ... the weighted draws are close to uniform
+    # The estimated azimuth is the true one up to a constant offset and a direction: the mean
+    # resultant length of their difference (or sum) is ~1.
+    a = azimuths(R, up_axis(R)).float()
+    resultant = max(float(torch.exp(1j * (a - s * azimuth)).mean().abs()) for s in (1, -1))
+    assert resultant > 0.99
+
+
+def test_batches_pair_different_instances():
+    ids = torch.arange(30) % 6  # 30 images of 6 instances
+    sampler = BatchSampler(torch.ones(30, dtype=torch.float64), ids, batch_size=5, seed=0)
+    for _ in range(200):
+        batch = sampler.sample()
+        assert len(set(ids[batch].tolist())) == 5  # five distinct instances
+    crowded = BatchSampler(torch.ones(30, dtype=torch.float64), ids, batch_size=8, seed=0).sample()
+    assert len(set(crowded.tolist())) == 8 and len(set(ids[crowded].tolist())) == 6  # all instances used
+    allowed = allowed_pairs(ids[crowded])
+    same = ids[crowded][:, None] == ids[crowded][None, :]
+    assert torch.equal(allowed, ~same) and not allowed.diagonal().any()
