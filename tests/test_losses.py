@@ -382,3 +382,17 @@ def test_min_k_perceptual_loss_is_smallest_at_the_true_geometry(camera_model):
         for wrong_R in (args["R"] @ Rz(math.radians(10)), args["R"] @ Rz(math.radians(-10))):
             wrong = min_k_perceptual_loss(features=features, k=2, **{**args, "R": wrong_R}).item()
             assert truth < 0.2 * wrong, (camera_model, extractor, truth, wrong)
+
+
+def test_min_k_mean_matches_a_brute_force_loop():
+    g = torch.Generator().manual_seed(3)
+    d = torch.rand(4, 4, 5, generator=g)
+    valid = ~torch.eye(4, dtype=torch.bool)
+    valid[2] = False
+    valid[1, 3] = False
+    got = losses.min_k_mean(d, 2, valid)
+    for i in range(4):
+        for n in range(5):
+            allowed = sorted(float(d[i, j, n]) for j in range(4) if valid[i, j])
+            expected = sum(allowed[:2]) / len(allowed[:2]) if allowed else 0.0
+            assert abs(float(got[i, n]) - expected) < 1e-6

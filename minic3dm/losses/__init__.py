@@ -7,6 +7,7 @@
 | ``ray_projection_loss`` | App. C Eq. (16), perspective ray-projection loss |
 | ``naive_perspective_reprojection_loss`` | App. C Eq. (15), for comparison only |
 | ``min_k_perceptual_loss`` | Eqs. (6-7), cross-image min-k perceptual loss |
+| ``min_k_mean`` | Eq. (7)'s selection of the k best images per pixel |
 | ``emb_align_loss`` | Eq. (8), camera-embedding alignment |
 | ``mask_loss`` | Eq. (9), mask reprojection |
 | ``texture_loss`` | App. B Eq. (13), texture model |
@@ -19,7 +20,7 @@ Equation numbers follow the paper's continuous numbering, appendix included (as 
 All 2D quantities are in pixels of the H x W input image, also for maps predicted at
 H' x W' (``minic3dm.losses.maps``). Every loss returns a scalar averaged over the batch.
 """
-from minic3dm.losses.appearance import min_k_perceptual_loss, texture_loss
+from minic3dm.losses.appearance import min_k_mean, min_k_perceptual_loss, texture_loss
 from minic3dm.losses.maps import map_pixel_centres, resize_mask, sample_at_pixels
 from minic3dm.losses.prior import prior_loss
 from minic3dm.losses.projection import (ProjectionLoss, naive_perspective_reprojection_loss, ray_projection_loss,
@@ -29,7 +30,7 @@ from minic3dm.losses.weights import TERMS, LossWeights, total_loss
 
 __all__ = [
     "LossWeights", "ProjectionLoss", "TERMS", "emb_align_loss", "map_pixel_centres", "mask_loss",
-    "min_k_perceptual_loss", "naive_perspective_reprojection_loss", "prior_loss", "ray_projection_loss",
+    "min_k_mean", "min_k_perceptual_loss", "naive_perspective_reprojection_loss", "prior_loss", "ray_projection_loss",
     "relaxed_mask", "reprojection_loss", "resize_mask", "sample_at_pixels", "sample_sphere", "texture_loss",
     "total_loss",
 ]

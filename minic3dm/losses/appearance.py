@@ -96,14 +96,37 @@ def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch
         d = d + geometry.pseudo_huber(f_warp - f_ref[None], eps)  # (B_j, B_i, N)
     d = (d / len(features)).transpose(0, 1)  # (B_i, B_j, N)
 
-    d = torch.where(valid[..., None], d, torch.full_like(d, float("inf")))
-    best = d.topk(min(k, B - 1), dim=1, largest=False).values  # (B_i, k_max, N)
-    k_i = n_valid.clamp(max=k)  # (B_i,)
-    kept = torch.arange(best.shape[1], device=d.device)[None] < k_i[:, None]  # (B_i, k_max)
-    per_pixel = torch.where(kept[..., None], best, torch.zeros_like(best)).sum(1)
-    per_pixel = per_pixel / k_i.clamp(min=1)[:, None].to(d.dtype)  # (B_i, N)
+    per_pixel = min_k_mean(d, k, valid)  # (B_i, N)
     per_image = (per_pixel * w).sum(1) / w.sum(1)
     return per_image[n_valid > 0].mean()
+
+
+def min_k_mean(d: torch.Tensor, k: int, valid: torch.Tensor) -> torch.Tensor:
+    """Eq. (7)'s selection: per reference pixel, the mean of the k smallest allowed distances.
+
+    ``k_i = min(k, number of valid j)``; a reference with no valid j gets 0 (callers leave
+    it out of the average).
+
+    Args:
+        d: (B_i, B_j, N) distance of each reference pixel to its warp into each other image.
+        k: images kept per pixel, >= 1.
+        valid: (B_i, B_j) bool, which other images j each reference i may use.
+
+    Returns:
+        (B_i, N).
+    """
+    check_float(d, "d", (None, None, None), "(B_i, B_j, N)")
+    if not isinstance(k, int) or k < 1:
+        raise ValueError(f"k must be an int >= 1, got {k!r}")
+    if not isinstance(valid, torch.Tensor) or valid.dtype != torch.bool or tuple(valid.shape) != tuple(d.shape[:2]):
+        raise ValueError(f"valid must be a bool tensor of shape (B_i, B_j) = {tuple(d.shape[:2])}")
+    n_valid = valid.sum(1)  # (B_i,)
+    d = torch.where(valid[..., None], d, torch.full_like(d, float("inf")))
+    best = d.topk(min(k, d.shape[1]), dim=1, largest=False).values  # (B_i, k_max, N)
+    k_i = n_valid.clamp(max=k)  # (B_i,)
+    kept = torch.arange(best.shape[1], device=d.device)[None] < k_i[:, None]  # (B_i, k_max)
+    total = torch.where(kept[..., None], best, torch.zeros_like(best)).sum(1)
+    return total / k_i.clamp(min=1)[:, None].to(d.dtype)
 
 
 def _masked_mean(per_pixel: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
