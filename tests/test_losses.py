@@ -10,7 +10,7 @@ import torch
 
 from minic3dm.features import PhotometricFeatures
 from minic3dm.geometry import so3_exp
-from minic3dm.losses import (LossWeights, emb_align_loss, map_pixel_centres, mask_loss, min_k_perceptual_loss,
+from minic3dm.losses import (LossWeights, emb_align_loss, map_pixel_centres, mask_loss, min_k_mean, min_k_perceptual_loss,
                              naive_perspective_reprojection_loss, prior_loss, ray_projection_loss, relaxed_mask,
                              reprojection_loss, resize_mask, sample_at_pixels, sample_sphere, texture_loss,
                              total_loss)
@@ -390,7 +390,7 @@ def test_min_k_mean_matches_a_brute_force_loop():
     valid = ~torch.eye(4, dtype=torch.bool)
     valid[2] = False
     valid[1, 3] = False
-    got = losses.min_k_mean(d, 2, valid)
+    got = min_k_mean(d, 2, valid)
     for i in range(4):
         for n in range(5):
             allowed = sorted(float(d[i, j, n]) for j in range(4) if valid[i, j])
