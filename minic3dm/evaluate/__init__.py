@@ -15,9 +15,13 @@
 The F-score is that of Tatarchenko et al. (2019).
 
 Who normalises what:
-- Ground-truth clouds: the benchmark samples them on the ground-truth mesh
-  (``sample_mesh_points``) and normalises them (``normalise_gt_points``: zero mean, unit
-  variance per axis, App. E) BEFORE calling ``d_pcl``; ``d_pcl`` only centres them.
+- Ground-truth clouds: the benchmarks sample them on the ground-truth mesh
+  (``sample_mesh_points``) and normalise them BEFORE calling ``d_pcl``, which only centres
+  them. Headline numbers use isotropic normalisation (zero mean, total variance 3:
+  ``gt_cloud(per_axis=False)``); App. E's zero mean and unit variance per axis
+  (``normalise_gt_points``, ``gt_cloud(per_axis=True)``, in the object frame) is reported
+  beside it. Why: per-axis scaling does not commute with rotation, so even the ground-truth
+  surface scores far from 0 against it (car 0.50 vs 0.09); see ``baselines``' docstring.
 - Predicted clouds: ``d_pcl`` centres them and matches their total variance to the ground
   truth's, then aligns them rigidly (no reflection, no further scale).
 - ``chamfer``, ``fscore`` and ``fscore_curve`` compare clouds as given (pass
@@ -30,6 +34,9 @@ numpy and returns Python floats (or numpy arrays, where documented). Invalid inp
 ValueError naming the argument.
 """
 from .alignment import ICPSettings, align_for_pcl, d_pcl
+from .baselines import (RigidTeacher, Similarity, c3dm_clouds, c3dm_predictions, fill_missing, gt_cloud,
+                        keypoint_clouds, mean_shape_depth, rigid_teacher, teacher_frame, template_clouds,
+                        template_depth, template_points)
 from .canonical import canonical_map_error, dense_correspondence_accuracy, fit_kappa_alignment
 from .depth import d_depth
 from .keypoints import pck
@@ -39,4 +46,8 @@ __all__ = [
     "ICPSettings", "align_for_pcl", "canonical_map_error", "chamfer", "d_depth", "d_pcl",
     "dense_correspondence_accuracy", "fit_kappa_alignment", "fscore", "fscore_curve",
     "normalise_gt_points", "pck", "sample_mesh_points",
+    # baselines (Tables 1-2) and the clouds d_pcl compares
+    "RigidTeacher", "Similarity", "c3dm_clouds", "c3dm_predictions", "fill_missing", "gt_cloud",
+    "keypoint_clouds", "mean_shape_depth", "rigid_teacher", "teacher_frame", "template_clouds",
+    "template_depth", "template_points",
 ]
