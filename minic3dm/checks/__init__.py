@@ -1,0 +1,75 @@
+"""Autograders for the course exercises: ``checks.check("<id>", student_function)``.
+
+Each checker feeds the student's function and the library's the same seeded inputs, random
+and edge cases, and compares the outputs. A correct answer prints one line,
+``<id>: passed (...)``; a wrong one raises ``CheckFailed`` (an AssertionError) naming the
+input, the expected and the obtained value and, when the answer is what a typical mistake
+gives, the likely cause; a stub that raises ``NotImplementedError`` lets it through (the
+exercise is "not attempted"). The student's function has the library function's signature,
+except for ``rigid_factorization`` and ``procrustes`` (see ``checks.factorization``).
+
+| id | notebook | library reference | checker module |
+|---|---|---|---|
+| project_orthographic, project_perspective | 01 | ``geometry`` | ``projection`` |
+| rigid_factorization, procrustes | 02 | ``nrsfm``, ``geometry.procrustes`` | ``factorization`` |
+| pseudo_huber, rotation_6d_to_matrix | 03 | ``geometry`` | ``rotations`` |
+| deform, rotation_distance | 04 | ``nets.deform``, ``geometry`` | ``rotations`` |
+| orthographic_translation, perspective_translation, reprojection_loss | 05 | ``geometry``, ``losses`` | ``projection`` |
+| min_k_mean, sample_at_pixels | 06 | ``losses`` | ``maps`` |
+| emb_align_loss, sample_sphere | 07 | ``losses`` | ``maps`` |
+| chamfer, d_depth | 08 | ``evaluate`` | ``metrics`` |
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+from minic3dm.checks import factorization, maps, metrics, projection, rotations
+from minic3dm.checks._harness import CheckFailed
+
+#: Exercise id -> checker, in course order. A checker takes the student's function, raises
+#: CheckFailed on a wrong answer and returns a short summary of what it tested.
+EXERCISES: dict[str, Callable[[Callable], str]] = {
+    "project_orthographic": projection.check_project_orthographic,
+    "project_perspective": projection.check_project_perspective,
+    "rigid_factorization": factorization.check_rigid_factorization,
+    "procrustes": factorization.check_procrustes,
+    "pseudo_huber": rotations.check_pseudo_huber,
+    "rotation_6d_to_matrix": rotations.check_rotation_6d_to_matrix,
+    "deform": rotations.check_deform,
+    "rotation_distance": rotations.check_rotation_distance,
+    "orthographic_translation": projection.check_orthographic_translation,
+    "perspective_translation": projection.check_perspective_translation,
+    "reprojection_loss": projection.check_reprojection_loss,
+    "min_k_mean": maps.check_min_k_mean,
+    "sample_at_pixels": maps.check_sample_at_pixels,
+    "emb_align_loss": maps.check_emb_align_loss,
+    "sample_sphere": maps.check_sample_sphere,
+    "chamfer": metrics.check_chamfer,
+    "d_depth": metrics.check_d_depth,
+}
+
+
+def check(exercise_id: str, fn: Callable) -> None:
+    """Checks the student's ``fn`` for exercise ``exercise_id`` and prints ``<id>: passed (...)``.
+
+    Args:
+        exercise_id: one of ``EXERCISES``.
+        fn: the student's function.
+
+    Raises:
+        ValueError: for an unknown id or a non-callable ``fn``.
+        CheckFailed: on a wrong answer, with a hint.
+        NotImplementedError: from ``fn``, unchanged (the exercise is not attempted).
+    """
+    if exercise_id not in EXERCISES:
+        raise ValueError(f"exercise_id must be one of {sorted(EXERCISES)}, got {exercise_id!r}")
+    if not callable(fn):
+        raise ValueError(f"fn must be the function to check, got {type(fn).__name__}")
+    try:
+        summary = EXERCISES[exercise_id](fn)
+    except CheckFailed as failure:
+        raise CheckFailed(f"{exercise_id}: {failure}") from None
+    print(f"{exercise_id}: passed ({summary})")
+
+
+__all__ = ["CheckFailed", "EXERCISES", "check"]

@@ -1,0 +1,221 @@
+"""Exercise tooling for a class: student notebooks from the solution notebooks, and grading.
+
+    python -m minic3dm.course exercises --out DIR [NOTEBOOK ...]
+    python -m minic3dm.course check NOTEBOOK [--timeout S] [--json]
+
+The notebooks follow the exercise contract (``notebooks/INSTRUCTORS.md``): the part a student
+writes sits between the lines ``### BEGIN SOLUTION`` and ``### END SOLUTION`` of a solution
+cell (nbgrader metadata ``grade_id = "<id>-solution"``), and the next cell is the check cell
+``checks.check("<id>", <function>)`` (``grade_id = "<id>-check"``). ``exercises`` replaces each
+solution region by ``raise NotImplementedError("Exercise <id>: ...")`` at the same indentation
+and clears the outputs, keeping everything else (hints included) identical. ``check`` executes a
+notebook and reads each check cell's outcome: passed (it printed ``<id>: passed``), failed (a
+``CheckFailed`` or any other error, with its message) or not attempted (``NotImplementedError``).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import re
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import nbformat
+
+NOTEBOOKS_DIR = Path(__file__).resolve().parent.parent / "notebooks"
+BEGIN, END = "### BEGIN SOLUTION", "### END SOLUTION"
+_CHECK_CALL = re.compile(r"""checks\.check\(\s*["']([A-Za-z0-9_]+)["']""")
+
+
+# ----------------------------------------------------------------------------- student versions
+
+
+def _grade_id(cell, suffix: str) -> str | None:
+    grade_id = cell.get("metadata", {}).get("nbgrader", {}).get("grade_id", "")
+    return grade_id[: -len(suffix)] if grade_id.endswith(suffix) else None
+
+
+def check_cell_id(cell) -> str | None:
+    """The exercise id of a check cell (nbgrader ``<id>-check``, else the ``checks.check`` call)."""
+    if cell.cell_type != "code":
+        return None
+    found = _CHECK_CALL.search(cell.source)
+    return _grade_id(cell, "-check") or (found.group(1) if found else None)
+
+
+def has_solutions(nb) -> bool:
+    return any(c.cell_type == "code" and any(l.strip() == BEGIN for l in c.source.splitlines()) for c in nb.cells)
+
+
+def strip_solutions(source: str, exercise_id: str) -> str:
+    """Replaces every BEGIN/END SOLUTION region of a cell's source by a NotImplementedError stub.
+
+    Raises:
+        ValueError: a region without its END (or an END without a BEGIN).
+    """
+    out, indent = [], None
+    for line in source.splitlines():
+        marker = line.strip()
+        if marker == BEGIN:
+            if indent is not None:
+                raise ValueError(f"exercise {exercise_id}: {BEGIN!r} inside a solution region")
+            indent = line[: len(line) - len(line.lstrip())]
+            out.append(f'{indent}raise NotImplementedError("Exercise {exercise_id}: write your solution here")')
+        elif marker == END:
+            if indent is None:
+                raise ValueError(f"exercise {exercise_id}: {END!r} without {BEGIN!r}")
+            indent = None
+        elif indent is None:
+            out.append(line)
+    if indent is not None:
+        raise ValueError(f"exercise {exercise_id}: {BEGIN!r} without {END!r}")
+    return "\n".join(out)
+
+
+def student_version(nb):
+    """A copy of ``nb`` with solution regions stubbed and every output cleared."""
+    nb = copy.deepcopy(nb)
+    for i, cell in enumerate(nb.cells):
+        if cell.cell_type != "code":
+            continue
+        cell.outputs, cell.execution_count = [], None
+        if any(l.strip() in (BEGIN, END) for l in cell.source.splitlines()):
+            following = next((check_cell_id(c) for c in nb.cells[i + 1:] if check_cell_id(c)), None)
+            exercise_id = _grade_id(cell, "-solution") or following or f"cell {i}"
+            cell.source = strip_solutions(cell.source, exercise_id)
+    return nb
+
+
+def write_exercises(out_dir: Path, notebooks: list[Path]) -> list[Path]:
+    """Writes the student version of each notebook into ``out_dir`` (same file names).
+
+    Raises:
+        ValueError: ``out_dir`` is ``notebooks/`` (or inside it), a target would overwrite one of
+            the source notebooks, or a notebook has no solution markers.
+    """
+    out_dir = Path(out_dir).resolve()
+    sources = [Path(p).resolve() for p in notebooks]
+    if out_dir == NOTEBOOKS_DIR or NOTEBOOKS_DIR in out_dir.parents:
+        raise ValueError(f"--out must not be {NOTEBOOKS_DIR} or inside it (the solution notebooks live there, "
+                         f"and the test command runs every notebook there); got {out_dir}")
+    written = []
+    for src in sources:
+        target = out_dir / src.name
+        if target in sources:
+            raise ValueError(f"refusing to overwrite the source notebook {target}")
+        nb = nbformat.read(src, as_version=4)
+        if not has_solutions(nb):
+            raise ValueError(f"{src} has no {BEGIN!r} markers")
+        out_dir.mkdir(parents=True, exist_ok=True)
+        nbformat.write(student_version(nb), target)
+        written.append(target)
+    return written
+
+
+def default_notebooks() -> list[Path]:
+    """``notebooks/*.ipynb`` that contain solution markers."""
+    return [p for p in sorted(NOTEBOOKS_DIR.glob("*.ipynb")) if has_solutions(nbformat.read(p, as_version=4))]
+
+
+# ----------------------------------------------------------------------------- grading
+
+
+@dataclass
+class ExerciseResult:
+    """The outcome of one check cell: status is "passed", "failed" or "not attempted"."""
+
+    id: str
+    status: str
+    message: str
+
+
+def _error_line(output) -> str:
+    return f"{output.get('ename', 'Error')}: {output.get('evalue', '')}".strip()
+
+
+def results(nb) -> list[ExerciseResult]:
+    """The per-exercise report of an EXECUTED notebook, read from its check cells' outputs."""
+    report = []
+    for cell in nb.cells:
+        exercise_id = check_cell_id(cell)
+        if exercise_id is None:
+            continue
+        errors = [o for o in cell.get("outputs", []) if o.get("output_type") == "error"]
+        text = "".join(o.get("text", "") for o in cell.get("outputs", []) if o.get("output_type") == "stream")
+        if errors and errors[0].get("ename") == "NotImplementedError":
+            report.append(ExerciseResult(exercise_id, "not attempted", errors[0].get("evalue", "")))
+        elif errors:
+            error = errors[0]
+            message = error.get("evalue", "") if error.get("ename") == "CheckFailed" else _error_line(error)
+            report.append(ExerciseResult(exercise_id, "failed", message))
+        elif f"{exercise_id}: passed" in text:
+            report.append(ExerciseResult(exercise_id, "passed", text.strip().splitlines()[-1]))
+        else:
+            report.append(ExerciseResult(exercise_id, "failed", "the check cell did not report a result"))
+    return report
+
+
+def execute(path: Path, timeout: int = 600, kernel_name: str = "python3", allow_errors: bool = True):
+    """Runs the notebook at ``path`` in a fresh kernel (working directory: its folder)."""
+    from nbclient import NotebookClient
+
+    nb = nbformat.read(path, as_version=4)
+    client = NotebookClient(nb, timeout=timeout, kernel_name=kernel_name, allow_errors=allow_errors,
+                            resources={"metadata": {"path": str(Path(path).resolve().parent)}})
+    client.execute()
+    return nb
+
+
+def check_notebook(path: Path, timeout: int = 600, kernel_name: str = "python3") -> list[ExerciseResult]:
+    """Executes a student's notebook (continuing past errors) and reports each exercise."""
+    return results(execute(path, timeout, kernel_name))
+
+
+def format_report(report: list[ExerciseResult]) -> str:
+    lines = [f"{r.status:>13}  {r.id}" + (f"\n               {r.message}" if r.status == "failed" else "")
+             for r in report]
+    counts = {s: sum(r.status == s for r in report) for s in ("passed", "failed", "not attempted")}
+    lines.append(f"{counts['passed']}/{len(report)} passed, {counts['failed']} failed, "
+                 f"{counts['not attempted']} not attempted")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m minic3dm.course", description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    ex = commands.add_parser("exercises", help="write student notebooks (solutions replaced by stubs)")
+    ex.add_argument("--out", required=True, type=Path, help="output folder (not notebooks/)")
+    ex.add_argument("notebooks", nargs="*", type=Path,
+                    help="solution notebooks (default: notebooks/*.ipynb with solution markers)")
+    ch = commands.add_parser("check", help="execute a notebook and report each exercise")
+    ch.add_argument("notebook", type=Path)
+    ch.add_argument("--timeout", type=int, default=600, help="seconds per cell (default 600)")
+    ch.add_argument("--kernel", default="python3", help="Jupyter kernel name (default python3)")
+    ch.add_argument("--json", action="store_true", help="print the report as JSON")
+    args = parser.parse_args(argv)
+
+    if args.command == "exercises":
+        try:
+            written = write_exercises(args.out, args.notebooks or default_notebooks())
+        except ValueError as error:
+            parser.error(str(error))
+        print("\n".join(str(p) for p in written) or "no notebook with solution markers found")
+        return 0 if written else 1
+
+    if not args.notebook.is_file():
+        parser.error(f"no such notebook: {args.notebook}")
+    report = check_notebook(args.notebook, args.timeout, args.kernel)
+    if not report:
+        print(f"{args.notebook}: no check cells (checks.check(...)) found", file=sys.stderr)
+        return 2
+    print(json.dumps([asdict(r) for r in report], indent=1) if args.json else format_report(report))
+    return 0 if all(r.status == "passed" for r in report) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

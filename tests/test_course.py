@@ -1,0 +1,122 @@
+"""The exercise tooling on a three-exercise fixture notebook: student versions, execution, grading.
+
+Kernel start-up dominates, so only two kernels run: the student notebook executed strictly,
+and one notebook that chains the solution, student and one-wrong versions, graded through
+the command line and split into its three parts.
+"""
+import json
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbclient.exceptions import CellExecutionError
+
+from minic3dm import course
+
+FIXTURE = Path(__file__).parent / "fixtures" / "exercises_solution.ipynb"
+IDS = ["pseudo_huber", "chamfer", "rotation_distance"]
+ONE_SIDED = "    return torch.cdist(a, b).min(0).values.mean()"
+
+
+def solution_lines(nb) -> list[str]:
+    """The lines strictly between BEGIN and END SOLUTION, over all cells."""
+    lines, inside = [], False
+    for cell in nb.cells:
+        for line in cell.source.splitlines():
+            if line.strip() in (course.BEGIN, course.END):
+                inside = line.strip() == course.BEGIN
+            elif inside:
+                lines.append(line.strip())
+    return lines
+
+
+@pytest.fixture(scope="module")
+def student(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("student")
+    assert course.main(["exercises", "--out", str(out), str(FIXTURE)]) == 0
+    return out / FIXTURE.name
+
+
+def test_student_notebook_has_no_solution_code(student):
+    source, stub = nbformat.read(FIXTURE, as_version=4), nbformat.read(student, as_version=4)
+    lines = solution_lines(source)
+    assert len(lines) == 5
+    text = "\n".join(c.source for c in stub.cells)
+    for line in lines:
+        assert line not in text
+    assert course.BEGIN not in text and course.END not in text
+    assert text.count("raise NotImplementedError(\"Exercise ") == 3
+    assert '    raise NotImplementedError("Exercise chamfer: write your solution here")' in text
+
+
+def test_student_notebook_keeps_everything_else(student):
+    source, stub = nbformat.read(FIXTURE, as_version=4), nbformat.read(student, as_version=4)
+    assert len(source.cells) == len(stub.cells)
+    for a, b in zip(source.cells, stub.cells):
+        assert a.metadata == b.metadata and a.cell_type == b.cell_type
+        kept = [l for l in a.source.splitlines() if l.strip() not in solution_lines(source)
+                and l.strip() not in (course.BEGIN, course.END)]
+        assert [l for l in b.source.splitlines() if "NotImplementedError" not in l] == kept
+        if b.cell_type == "code":
+            assert b.outputs == [] and b.execution_count is None
+    assert sum("# HINT:" in c.source for c in stub.cells) == 3
+
+
+def test_refuses_to_overwrite_sources_or_write_into_notebooks(tmp_path):
+    with pytest.raises(ValueError, match="overwrite the source"):
+        course.write_exercises(FIXTURE.parent, [FIXTURE])
+    with pytest.raises(ValueError, match="must not be"):
+        course.write_exercises(course.NOTEBOOKS_DIR / "student", [FIXTURE])
+    with pytest.raises(ValueError, match="without"):
+        course.strip_solutions("    ### BEGIN SOLUTION\n    x = 1", "x")
+
+
+def test_student_notebook_stops_at_the_first_exercise(student):
+    with pytest.raises(CellExecutionError) as error:
+        course.execute(student, timeout=120, allow_errors=False)
+    assert error.value.ename == "NotImplementedError"
+    assert "Exercise pseudo_huber" in error.value.evalue
+
+
+def test_check_reports_solved_unsolved_and_one_wrong(student, tmp_path, capsys):
+    solved = nbformat.read(FIXTURE, as_version=4)
+    unsolved = nbformat.read(student, as_version=4)
+    wrong = nbformat.read(FIXTURE, as_version=4)
+    chamfer_cell = next(c for c in wrong.cells if c.source.startswith("def chamfer"))
+    body = chamfer_cell.source.splitlines()
+    begin = body.index("    " + course.BEGIN)
+    chamfer_cell.source = "\n".join(body[: begin + 1] + [ONE_SIDED] + body[body.index("    " + course.END):])
+    cells = solved.cells + unsolved.cells + wrong.cells
+    for i, cell in enumerate(cells):
+        cell.id = f"cell-{i}"
+    chained = nbformat.v4.new_notebook(cells=cells, metadata=solved.metadata)
+    path = tmp_path / "chained.ipynb"
+    nbformat.write(chained, path)
+
+    assert course.main(["check", str(path), "--json", "--timeout", "120"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert [r["id"] for r in report] == IDS * 3
+    solved_part, unsolved_part, wrong_part = report[:3], report[3:6], report[6:]
+    assert [r["status"] for r in solved_part] == ["passed"] * 3
+    assert [r["status"] for r in unsolved_part] == ["not attempted"] * 3
+    assert [r["status"] for r in wrong_part] == ["passed", "failed", "passed"]
+    assert "one-sided" in wrong_part[1]["message"]
+
+
+def test_exit_status_and_text_report(monkeypatch, capsys):
+    passed = [course.ExerciseResult(i, "passed", f"{i}: passed") for i in IDS]
+    monkeypatch.setattr(course, "check_notebook", lambda *args: passed)
+    assert course.main(["check", str(FIXTURE)]) == 0
+    assert "3/3 passed" in capsys.readouterr().out
+    mixed = passed[:2] + [course.ExerciseResult("rotation_distance", "failed", "rotation_distance: on ...")]
+    monkeypatch.setattr(course, "check_notebook", lambda *args: mixed)
+    assert course.main(["check", str(FIXTURE)]) == 1
+    out = capsys.readouterr().out
+    assert "failed  rotation_distance" in out and "rotation_distance: on ..." in out
+
+
+def test_exercise_ids_from_metadata_or_call():
+    cell = nbformat.v4.new_code_cell('checks.check("chamfer", my_chamfer)')
+    assert course.check_cell_id(cell) == "chamfer"
+    cell.metadata = {"nbgrader": {"grade_id": "d_depth-check"}}
+    assert course.check_cell_id(cell) == "d_depth"
