@@ -1,0 +1,357 @@
+"""The one-command demo: ``python -m minic3dm.demo`` goes from pixels to 3D in a few minutes.
+
+What it does (each step shows a progress bar):
+
+1. Data. Renders ``--n-train`` images of a ``data_synth`` category (``--category``, default
+   ``car``) and a held-out set of ``--n-test`` images of other instances; or loads your own
+   folder with ``--data PATH`` (layout: ``minic3dm.userdata``) and holds out 20% of its
+   instances.
+2. Teacher. Fits C3DPO (``minic3dm.nrsfm.fit_c3dpo``) on the training keypoints (Sec. 3.2).
+3. C3DM. Trains ``minic3dm.train.train_c3dm`` with the ``TrainConfig`` defaults for
+   ``--minutes`` of wall-clock time (or ``--steps`` steps).
+4. Evaluation on the held-out images, against the renderer's ground truth (user data: only
+   where ``ground_truth.npz`` exists): ``d_depth`` (orthographic cameras: best of z / -z),
+   canonical-map error (degrees, after the orthogonal alignment fitted on training images)
+   and ``d_pcl`` of the 360 deg shape (``full_shape``) on the first ``PCL_IMAGES`` images.
+   Baselines: the category's template shape posed by the ground-truth pose and by the
+   model's predicted pose (depth), the template shape and C3DPO's sparse 3D keypoints
+   (``d_pcl``).
+5. Output in ``--out`` (default ``demo_out/``): ``results.md`` (the table that is printed),
+   ``inputs.png``, ``canonical_maps.png`` (predicted kappa as colour vs ground truth),
+   ``reconstruction.png`` (depth, the visible points rendered off screen by PyVista from the
+   input view and a side view, and the 360 deg shape from the side view), ``texture_transfer.png``, and for each shown image
+   ``ply/reconstruction_<i>.ply`` (one point per mask pixel, the image's colours) and
+   ``ply/full_shape_<i>.ply`` (``FULL_SHAPE_POINTS`` points, colours from the texture model C),
+   binary PLY files that MeshLab opens.
+
+Time: training takes ``--minutes`` (default 2.5) of wall clock; data, teacher, evaluation and
+figures take about 2.1 CPU-minutes more (measured: 6.4 min wall in all with 1 thread on a 2-core
+machine shared by other jobs, load average ~6; expect about 4-5 min on 2 idle cores).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy import ndimage
+from tqdm.auto import tqdm
+
+from minic3dm import viz
+from minic3dm.evaluate import (canonical_map_error, d_depth, d_pcl, fit_kappa_alignment, normalise_gt_points,
+                               sample_mesh_points)
+from minic3dm.geometry import procrustes, unproject_orthographic
+from minic3dm.io import save_figure, write_ply
+from minic3dm.model import upsample_maps
+from minic3dm.nrsfm import fit_c3dpo
+from minic3dm.sampling import teacher_predict
+from minic3dm.train import TrainConfig, train_c3dm
+from minic3dm.userdata import UserDataError, load_user_dataset
+
+CATEGORIES = ("car", "face", "bird")
+TEST_SEED = 7  # the held-out set; training sets use 1000 + --seed (other instances)
+SHOW = 4  # held-out images drawn in the figures and written as PLY
+PCL_IMAGES = 5  # held-out images scored by d_pcl (ICP with 48 starts costs ~1 s each)
+FULL_SHAPE_POINTS = 2000  # points of each full_shape PLY and of each d_pcl cloud
+ALIGNMENT_IMAGES = 100  # training images the kappa alignment is fitted on
+
+
+# ----------------------------------------------------------------------------- options
+
+
+def _positive(kind):
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
+                                             f"got {text!r}") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        return value
+    return parse
+
+
+def _device(text: str) -> str:
+    try:
+        device = torch.device(text)
+    except RuntimeError:
+        raise argparse.ArgumentTypeError(f"not a torch device: {text!r} (use cpu, cuda or cuda:N)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available on this machine (use --device cpu)")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise argparse.ArgumentTypeError(f"{text!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise argparse.ArgumentTypeError(f"{text!r}: MPS is not available on this machine (use --device cpu)")
+    if device.type not in ("cpu", "cuda", "mps"):
+        raise argparse.ArgumentTypeError(f"unsupported device {text!r} (use cpu, cuda or mps)")
+    return text
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m minic3dm.demo", description=__doc__.split("\n")[0])
+    parser.add_argument("--category", choices=CATEGORIES, default="car", help="synthetic category (default car; ignored with --data)")
+    parser.add_argument("--data", type=Path, default=None, help="your own dataset folder (see minic3dm.userdata)")
+    parser.add_argument("--minutes", type=_positive(float), default=2.5,
+                        help="C3DM training budget in wall-clock minutes (default 2.5: the demo stays within 5)")
+    parser.add_argument("--steps", type=_positive(int), default=None, help="train this many steps instead of --minutes")
+    parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out/)")
+    parser.add_argument("--device", type=_device, default="cpu", help="torch device for C3DM (default cpu)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the data, teacher and training (>= 0)")
+    parser.add_argument("--n-train", type=_positive(int), default=600, help="rendered training images (default 600)")
+    parser.add_argument("--n-test", type=_positive(int), default=40, help="rendered held-out images (default 40)")
+    parser.add_argument("--image-size", type=_positive(int), default=64, help="rendered image side, a multiple of 16")
+    parser.add_argument("--n-basis", type=_positive(int), default=None,
+                        help="shape basis size D (default: the category's; C3DPO's default for --data)")
+    parser.add_argument("--teacher-steps", type=_positive(int), default=None,
+                        help="C3DPO steps of each stage, fit and refinement (default: C3DPOConfig's 600 / 1500)")
+    args = parser.parse_args(argv)
+    if args.seed < 0:
+        parser.error(f"argument --seed: must be >= 0, got {args.seed}")
+    if args.image_size % 16:
+        parser.error(f"argument --image-size: must be a multiple of 16, got {args.image_size}")
+    if args.data is not None:
+        try:
+            args.dataset = load_user_dataset(args.data)
+        except UserDataError as error:
+            parser.error(f"argument --data: {error}")
+        if len({int(s["instance_id"]) for s in args.dataset}) < 2:
+            parser.error("argument --data: needs at least 2 instances (one is held out)")
+    elif args.n_train < 2:
+        parser.error("argument --n-train: must be >= 2")
+    return args
+
+
+# ----------------------------------------------------------------------------- data and training
+
+
+def synthetic_data(category: str, n_train: int, n_test: int, image_size: int, seed: int):
+    """(train, test): rendered samples of ``category``; the test set holds other instances."""
+    from data_synth import make_dataset
+
+    train = make_dataset(category, n_train, seed=1000 + seed, image_size=image_size, progress=True)
+    test = make_dataset(category, n_test, seed=TEST_SEED, image_size=image_size, progress=True)
+    return [train[i] for i in range(len(train))], [test[i] for i in range(len(test))]
+
+
+def stack(samples, key: str) -> torch.Tensor:
+    return torch.stack([s[key] for s in samples])
+
+
+def fit_teacher(train, n_basis: int | None, seed: int, steps: int | None):
+    """C3DPO on the training keypoints, in the units ``sampling.teacher_predict`` expects."""
+    kp, vis, K = stack(train, "keypoints"), stack(train, "keypoint_visibility"), stack(train, "intrinsics")
+    options = dict(n_basis=n_basis, seed=seed, progress=True)
+    if steps is not None:
+        from minic3dm.nrsfm import C3DPOConfig
+        options["config"] = C3DPOConfig(n_steps=steps, n_refine_steps=steps)
+    if train[0]["camera"] == "orthographic":
+        return fit_c3dpo(unproject_orthographic(kp, K), vis, "orthographic", **options)
+    return fit_c3dpo(kp, vis, K, **options)
+
+
+@torch.no_grad()
+def predict(model, samples, device, batch: int = 25) -> dict:
+    """The model's outputs on ``samples``: maps read at the input pixels, codes and poses."""
+    keys = ("depth", "points", "kappa", "alpha", "beta", "R", "t")
+    outs = {k: [] for k in keys}
+    for start in range(0, len(samples), batch):
+        rows = samples[start:start + batch]
+        images, masks = stack(rows, "image").to(device), stack(rows, "mask").to(device)
+        out = model.reconstruct(images, masks, stack(rows, "intrinsics").float().to(device))
+        full = upsample_maps(out, tuple(images.shape[-2:]))
+        for k in keys:
+            outs[k].append((full[k] if k in full else getattr(out, k)).cpu())
+    return {k: torch.cat(v) for k, v in outs.items()}
+
+
+# ----------------------------------------------------------------------------- baselines
+# A local stand-in for the shared baselines (template posed by the GT / predicted pose,
+# C3DPO's sparse keypoints); swap for minic3dm.evaluate.baselines when it lands.
+
+
+def _teacher_frame(category, teacher):
+    """Similarity (s, M, c) with ``teacher mean shape ~ s M (template keypoints) + c``."""
+    template_kp = category.keypoints_on(category.template_mesh()[0])
+    M, c, s = procrustes(template_kp[None].double(), teacher.basis[0][None].double().cpu(), allow_scale=True,
+                         allow_reflection=True)
+    return float(s[0]), M[0].float(), c[0].float()
+
+
+def _template_depth(category, R, t, K, camera, size, mask, frame=None) -> torch.Tensor:
+    """(B, 1, H, W) depth of the template posed by R, t; mask pixels it misses take the
+    depth of the nearest pixel it covers."""
+    from data_synth.raster import rasterize
+
+    V, faces = category.template_mesh()
+    if frame is not None:
+        s, M, c = frame
+        V = s * V @ M.T + c
+    depth = rasterize(V[None] @ R.transpose(1, 2) + t[:, None], faces, K, camera, size).depth[:, None]
+    for b in range(len(depth)):
+        covered = (depth[b, 0] > 0).numpy()
+        if covered.any():
+            _, (i, j) = ndimage.distance_transform_edt(~covered, return_indices=True)
+            depth[b, 0] = depth[b, 0][torch.from_numpy(i), torch.from_numpy(j)]
+    return depth * mask
+
+
+def kappa_alignment(model, train, device) -> torch.Tensor:
+    """(3, 3) orthogonal Q taking the model's kappa frame to the ground truth's, fitted on
+    the first ``ALIGNMENT_IMAGES`` training images (``fit_kappa_alignment``)."""
+    align = train[:ALIGNMENT_IMAGES]
+    Q = fit_kappa_alignment(predict(model, align, device)["kappa"], stack(align, "kappa"), stack(align, "mask"))
+    return torch.from_numpy(Q).float()
+
+
+def evaluate(model, teacher, category, train, test, pred, Q, device) -> list[dict]:
+    """Rows of the results table (the metrics the data's ground truth allows); Q from
+    ``kappa_alignment`` (None without ground truth)."""
+    rows = {"C3DM": {}}
+    if Q is None or "depth" not in test[0]:
+        return [{"method": "C3DM"}]
+    mask, gt_depth = stack(test, "mask"), stack(test, "depth")
+    flip = test[0]["camera"] == "orthographic"
+    score_depth = lambda d: float(d_depth(d, gt_depth, mask, flip=flip, relative=True).mean())
+    rows["C3DM"]["d_depth"] = score_depth(pred["depth"])
+    rows["C3DM"]["kappa err"] = canonical_map_error(pred["kappa"], stack(test, "kappa"), mask, alignment=Q)
+    if category is not None:
+        K, size, camera = stack(test, "intrinsics"), mask.shape[-1], test[0]["camera"]
+        rows["template @ GT pose"] = {"d_depth": score_depth(
+            _template_depth(category, stack(test, "R"), stack(test, "t"), K, camera, size, mask))}
+        rows["template @ pred pose"] = {"d_depth": score_depth(_template_depth(
+            category, pred["R"], pred["t"], K, camera, size, mask, _teacher_frame(category, teacher)))}
+    if "mesh_vertices" in test[0]:
+        shown = test[:PCL_IMAGES]
+        bank = model.kappa_bank(stack(train[:50], "image").to(device), stack(train[:50], "mask").to(device),
+                                FULL_SHAPE_POINTS, torch.Generator().manual_seed(0))
+        cloud = model.full_shape(pred["alpha"][:PCL_IMAGES].to(device), pred["R"][:PCL_IMAGES].to(device), bank).cpu()
+        sparse = teacher_predict(teacher, stack(shown, "keypoints"), stack(shown, "keypoint_visibility"),
+                                 stack(shown, "intrinsics").float(), shown[0]["camera"])
+        basis = teacher.basis.detach().float().cpu()  # (D+1, K, 3)
+        lifted = basis[0] + torch.einsum("nd,dkj->nkj", sparse[0], basis[1:])  # (n, K, 3), Eq. (1) at keypoints
+        clouds = {"C3DM": cloud, "C3DPO keypoints": lifted}
+        if category is not None:
+            V, faces = category.template_mesh()
+            clouds["template"] = [sample_mesh_points(V, faces, FULL_SHAPE_POINTS)] * len(shown)
+        scores = {k: [] for k in clouds}
+        for n, s in enumerate(tqdm(shown, desc="d_pcl")):
+            gt = normalise_gt_points(sample_mesh_points(s["mesh_vertices"], s["mesh_faces"], FULL_SHAPE_POINTS, n))
+            for name, c in clouds.items():
+                scores[name].append(d_pcl(c[n], gt))
+        for name, values in scores.items():
+            rows.setdefault(name, {})["d_pcl"] = float(np.mean(values))
+    return [{"method": name, **metrics} for name, metrics in rows.items()]
+
+
+def table(rows: list[dict], camera: str, n_test: int) -> str:
+    columns = {"d_depth": "d_depth (flip)" if camera == "orthographic" else "d_depth",
+               "kappa err": "kappa err (deg)", "d_pcl": f"d_pcl ({min(PCL_IMAGES, n_test)} images)"}
+    lines = ["| method | " + " | ".join(columns.values()) + " |", "|---|" + "---:|" * len(columns)]
+    for r in rows:
+        lines.append(f"| {r['method']} | " + " | ".join(f"{r[c]:.3f}" if c in r else "-" for c in columns) + " |")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- figures and files
+
+
+def _rgb(image: torch.Tensor) -> np.ndarray:
+    return image.permute(1, 2, 0).clamp(0, 1).numpy()
+
+
+def write_outputs(out: Path, model, train, test, pred, Q, device) -> list[Path]:
+    """The figures and PLY files of the module docstring; returns their paths."""
+    (out / "ply").mkdir(parents=True, exist_ok=True)
+    shown = test[:SHOW]
+    n = len(shown)
+    camera, size = shown[0]["camera"], shown[0]["image"].shape[-1]
+    written = []
+
+    def figure(name, rows, titles):
+        save_figure(out / name, viz.image_grid(rows, titles))
+        written.append(out / name)
+
+    figure("inputs.png", [[_rgb(s["image"]) for s in shown]], [[f"held-out {i}" for i in range(n)]])
+    rows, titles = [], []
+    for i, s in enumerate(shown):
+        kappa = pred["kappa"][i] if Q is None else torch.einsum("ij,jhw->ihw", Q, pred["kappa"][i])
+        rows.append([_rgb(s["image"]), viz.kappa_to_rgb(kappa, s["mask"])]
+                    + ([viz.kappa_to_rgb(s["kappa"], s["mask"])] if "kappa" in s else []))
+        titles.append(["input", "predicted kappa" + ("" if Q is None else " (aligned)"), "ground-truth kappa"])
+    figure("canonical_maps.png", rows, titles)
+
+    bank = model.kappa_bank(stack(train[:50], "image").to(device), stack(train[:50], "mask").to(device),
+                            FULL_SHAPE_POINTS, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        full = model.full_shape(pred["alpha"][:n].to(device), pred["R"][:n].to(device), bank, pred["t"][:n].to(device))
+        full_rgb = model.C(bank.expand(n, -1, -1), pred["beta"][:n].to(device))
+    rows, titles = [], []
+    for i, s in tqdm(list(enumerate(shown)), desc="rendering point clouds"):
+        m = s["mask"][0]
+        points = pred["points"][i].permute(1, 2, 0)[m]  # (P, 3): one point per mask pixel
+        colors = s["image"].permute(1, 2, 0)[m].clamp(0, 1)
+        write_ply(out / "ply" / f"reconstruction_{i}.ply", points, colors)
+        write_ply(out / "ply" / f"full_shape_{i}.ply", full[i].cpu(), full_rgb[i].cpu())
+        written += [out / "ply" / f"reconstruction_{i}.ply", out / "ply" / f"full_shape_{i}.ply"]
+        depth = pred["depth"][i, 0].numpy()
+        shade = np.where(m.numpy(), (depth - depth[m.numpy()].min()) / max(np.ptp(depth[m.numpy()]), 1e-6), 1.0)
+        K = s["intrinsics"]
+        rows.append([_rgb(s["image"]), np.repeat(shade[..., None], 3, -1),
+                     viz.render_points(points, colors, K, camera, size, view="input"),
+                     viz.render_points(points, colors, K, camera, size, view="side"),
+                     viz.render_points(full[i].cpu(), full_rgb[i].cpu(), K, camera, size, view="side")])
+        titles.append(["input", "depth (near = dark)", "points, input view", f"points, {viz.SIDE_ANGLE:.0f} deg turn",
+                       "full shape, same turn"])
+    figure("reconstruction.png", rows, titles)
+
+    a, b = stack(shown, "image").to(device), stack(shown[1:] + shown[:1], "image").to(device)
+    ma, mb = stack(shown, "mask").to(device), stack(shown[1:] + shown[:1], "mask").to(device)
+    transfer = model.texture_transfer(a, b, ma, mb).cpu()
+    rows = [[_rgb(a[i].cpu()), _rgb(b[i].cpu()), _rgb(transfer[i] + (~mb[i].cpu()).float())] for i in range(n)]
+    figure("texture_transfer.png", rows, [["texture from", "geometry of", "transferred"]] * n)
+    return written
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    start = time.monotonic()
+    if args.data is not None:
+        train, test = args.dataset.split(0.2, seed=args.seed)
+        train, test, category = train.samples, test.samples, None
+        n_basis = args.n_basis
+    else:
+        from data_synth import get_category
+        category = get_category(args.category)
+        train, test = synthetic_data(category, args.n_train, args.n_test, args.image_size, args.seed)
+        n_basis = args.n_basis or category.n_alpha
+    print(f"data: {len(train)} training and {len(test)} held-out images, {train[0]['camera']} camera", flush=True)
+    teacher = fit_teacher(train, n_basis, args.seed, args.teacher_steps)
+    config = TrainConfig(max_steps=args.steps, max_minutes=None if args.steps else args.minutes, seed=args.seed,
+                         device=args.device, fresh_pool=0, progress=True)
+    model = train_c3dm(train, teacher, config)
+    pred = predict(model, test, args.device)
+    Q = kappa_alignment(model, train, args.device) if "kappa" in train[0] else None
+    rows = evaluate(model, teacher, category, train, test, pred, Q, args.device)
+    args.out.mkdir(parents=True, exist_ok=True)
+    files = write_outputs(args.out, model, train, test, pred, Q, args.device)
+    text = table(rows, train[0]["camera"], len(test))
+    minutes = (time.monotonic() - start) / 60
+    notes = (f"{args.data or args.category}: {len(model.history)} training steps; held-out set of {len(test)} "
+             f"images; demo wall time {minutes:.1f} min")
+    if "depth" not in test[0]:
+        notes += "; no ground truth (ground_truth.npz) in the data, so no metrics"
+    (args.out / "results.md").write_text(text + "\n\n" + notes + "\n")
+    (args.out / "metrics.json").write_text(json.dumps({"rows": rows, "steps": len(model.history),
+                                                       "minutes": minutes}, indent=2))
+    print(text + "\n\n" + notes)
+    print(f"wrote {len(files) + 2} files to {args.out}/")
+    return {"rows": rows, "files": files + [args.out / "results.md", args.out / "metrics.json"]}
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,102 @@
+"""Files the demo hands to other programs: PLY point clouds (MeshLab, trimesh) and PNG images.
+
+Every writer is atomic: it writes ``path + ".tmp"`` and moves it over ``path`` with
+``os.replace``, so an interrupted run never leaves a half-written file that a viewer would
+choke on.
+
+PLY. ``write_ply`` writes the binary little-endian variant of the format (Turk 1994): a text
+header naming the vertex properties, then one packed record per vertex,
+``float x, y, z`` and, with colours, ``uchar red, green, blue``. MeshLab, CloudCompare,
+Blender and ``trimesh.load`` all read it; no faces are written (a point cloud).
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+
+def _as_array(x, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    if not isinstance(x, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array or torch tensor, got {type(x).__name__}")
+    return x
+
+
+def _replace_atomically(path, write) -> None:
+    """Calls ``write(tmp_path)`` and moves the result over ``path``."""
+    path = os.fspath(path)
+    tmp = f"{path}.tmp"
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_ply(path, points, colors=None) -> None:
+    """Writes a point cloud as a binary little-endian PLY file, atomically.
+
+    Args:
+        path: output file (``.ply``).
+        points: (N, 3) finite coordinates, N >= 1 (stored as float32).
+        colors: optional (N, 3) RGB, floats in [0, 1] or uint8 in [0, 255].
+    """
+    P = _as_array(points, "points")
+    if P.ndim != 2 or P.shape[1] != 3 or P.shape[0] == 0:
+        raise ValueError(f"points must have shape (N, 3) with N >= 1, got {P.shape}")
+    if not np.isfinite(P).all():
+        raise ValueError("points must be finite (no NaN or inf)")
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        C = _as_array(colors, "colors")
+        if C.shape != P.shape:
+            raise ValueError(f"colors must have the shape of points {P.shape}, got {C.shape}")
+        if C.dtype != np.uint8:
+            if not (np.isfinite(C).all() and C.min() >= 0 and C.max() <= 1):
+                raise ValueError("float colors must be finite and in [0, 1]")
+            C = np.round(C * 255).astype(np.uint8)
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertices = np.empty(len(P), dtype=fields)
+    for i, axis in enumerate("xyz"):
+        vertices[axis] = P[:, i]
+    if colors is not None:
+        for i, channel in enumerate(("red", "green", "blue")):
+            vertices[channel] = C[:, i]
+    types = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", "comment written by minic3dm",
+              f"element vertex {len(P)}"] + [f"property {types[t]} {name}" for name, t in fields] + ["end_header"]
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            f.write(("\n".join(header) + "\n").encode("ascii"))
+            f.write(vertices.tobytes())
+
+    _replace_atomically(path, write)
+
+
+def save_png(path, image) -> None:
+    """Writes an (H, W, 3) / (H, W) image (floats in [0, 1] or uint8) as PNG, atomically."""
+    from PIL import Image
+
+    A = _as_array(image, "image")
+    if A.ndim not in (2, 3) or (A.ndim == 3 and A.shape[2] not in (3, 4)):
+        raise ValueError(f"image must have shape (H, W), (H, W, 3) or (H, W, 4), got {A.shape}")
+    if A.dtype != np.uint8:
+        if not (np.isfinite(A).all() and A.min() >= 0 and A.max() <= 1):
+            raise ValueError("float images must be finite and in [0, 1]")
+        A = np.round(A * 255).astype(np.uint8)
+    _replace_atomically(path, lambda tmp: Image.fromarray(A).save(tmp, format="PNG"))
+
+
+def save_figure(path, figure) -> None:
+    """Saves a matplotlib figure as PNG, atomically, and closes it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        _replace_atomically(path, lambda tmp: figure.savefig(tmp, format="png", dpi=100, bbox_inches="tight"))
+    finally:
+        plt.close(figure)
