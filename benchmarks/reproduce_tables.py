@@ -49,7 +49,7 @@ from tqdm.auto import tqdm  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_c3dm import CATEGORY_WEIGHTS  # noqa: E402
+from bench_c3dm import CATEGORY_WEIGHTS, write_section  # noqa: E402
 from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.evaluate import (ICPSettings, align_for_pcl, c3dm_clouds, c3dm_predictions,  # noqa: E402
                                canonical_map_error, chamfer, d_depth, fit_kappa_alignment, fscore_curve, gt_cloud,
@@ -310,18 +310,6 @@ def figures(results: dict, fig2_category: str, out: Path) -> list[Path]:
     return paths
 
 
-def write_section(path: Path, title: str, text: str) -> None:
-    """Replaces (or appends) the ``## title`` section of the results file, leaving the others alone."""
-    lines = path.read_text().splitlines() if path.exists() else ["# Benchmark results"]
-    out, skipping = [], False
-    for line in lines:
-        if line.startswith("## "):
-            skipping = line.strip() == title
-        if not skipping:
-            out.append(line)
-    path.write_text("\n".join(out).rstrip() + "\n\n" + title + "\n\n" + text.rstrip() + "\n")
-
-
 def run_category(name: str, s: Settings, scorer: Scorer, bar) -> dict:
     ctx = prepare(name, s)
     bar.update(1)
@@ -370,9 +358,13 @@ def main():
             setattr(s, field, value)
     if args.minutes is not None and args.steps is None:
         s.steps = None
-    if s.n_train < 10 or s.n_test < 1 or args.threads < 1 or (s.steps is not None and s.steps < 1):
-        raise SystemExit("--n-train must be >= 10 (a batch of 10 distinct instances), --n-test, --threads and "
-                         "--steps >= 1")
+    for name, value, least in (("--n-train", s.n_train, 10), ("--n-test", s.n_test, 1), ("--threads", args.threads, 1),
+                               ("--steps", 1 if s.steps is None else s.steps, 1)):
+        if value < least:
+            parser.error(f"argument {name}: must be >= {least}, got {value}"
+                         + (" (a batch holds 10 distinct instances)" if name == "--n-train" else ""))
+    if not s.minutes > 0:
+        parser.error(f"argument --minutes: must be > 0, got {s.minutes}")
     results_path = args.results or (Path(tempfile.gettempdir()) / "minic3dm_quick" / "RESULTS.md" if args.quick
                                     else Path(__file__).resolve().parent / "RESULTS.md")
     results_path.parent.mkdir(parents=True, exist_ok=True)
@@ -390,7 +382,7 @@ def main():
     paths = figures(results, s.fig2_category, figure_dir)
     total = (time.monotonic() - start) / 60
 
-    load = open("/proc/loadavg").read().split()[0] if Path("/proc/loadavg").exists() else "?"
+    load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
     budget = f"{s.steps} steps" if s.steps else f"{s.minutes} min"
     notes = "\n".join([
         f"- command: `python benchmarks/reproduce_tables.py {' '.join(sys.argv[1:])}`; whole run {total:.1f} min wall",

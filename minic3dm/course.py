@@ -46,6 +46,7 @@ def check_cell_id(cell) -> str | None:
 
 
 def has_solutions(nb) -> bool:
+    """True when a code cell of ``nb`` has a ``### BEGIN SOLUTION`` line."""
     return any(c.cell_type == "code" and any(l.strip() == BEGIN for l in c.source.splitlines()) for c in nb.cells)
 
 
@@ -209,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.notebook.is_file():
         parser.error(f"no such notebook: {args.notebook}")
+    if args.timeout <= 0:
+        parser.error(f"argument --timeout: must be > 0 seconds, got {args.timeout}")
     report = check_notebook(args.notebook, args.timeout, args.kernel)
     if not report:
         print(f"{args.notebook}: no check cells (checks.check(...)) found", file=sys.stderr)

@@ -12,10 +12,11 @@ What it does (each step shows a progress bar):
 4. Evaluation on the held-out images, against the renderer's ground truth (user data: only
    where ``ground_truth.npz`` exists): ``d_depth`` (orthographic cameras: best of z / -z),
    canonical-map error (degrees, after the orthogonal alignment fitted on training images)
-   and ``d_pcl`` of the 360 deg shape (``full_shape``) on the first ``PCL_IMAGES`` images.
-   Baselines: the category's template shape posed by the ground-truth pose and by the
-   model's predicted pose (depth), the template shape and C3DPO's sparse 3D keypoints
-   (``d_pcl``).
+   and ``d_pcl`` of the 360 deg shape (``full_shape``) on the first ``PCL_IMAGES`` images,
+   against the ground-truth mesh normalised isotropically (``gt_cloud(per_axis=False)``).
+   Baselines (``minic3dm.evaluate.baselines``): the category's template shape posed by the
+   ground-truth pose and by the model's predicted pose (depth), the template shape and
+   C3DPO's sparse 3D keypoints (``d_pcl``).
 5. Output in ``--out`` (default ``demo_out/``): ``results.md`` (the table that is printed),
    ``inputs.png``, ``canonical_maps.png`` (predicted kappa as colour vs ground truth),
    ``reconstruction.png`` (depth, the visible points rendered off screen by PyVista from the
@@ -38,17 +39,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy import ndimage
 from tqdm.auto import tqdm
 
 from minic3dm import viz
-from minic3dm.evaluate import (canonical_map_error, d_depth, d_pcl, fit_kappa_alignment, normalise_gt_points,
-                               sample_mesh_points)
-from minic3dm.geometry import procrustes, unproject_orthographic
-from minic3dm.io import save_figure, write_ply
-from minic3dm.model import upsample_maps
-from minic3dm.nrsfm import fit_c3dpo
-from minic3dm.sampling import teacher_predict
+from minic3dm.evaluate import (c3dm_clouds, c3dm_predictions, canonical_map_error, d_depth, d_pcl,
+                               fit_kappa_alignment, gt_cloud, keypoint_clouds, mean_shape_depth, teacher_frame,
+                               template_points)
+from minic3dm.geometry import unproject_orthographic
+from minic3dm.io import save_figure, write_ply, write_text
+from minic3dm.nrsfm import C3DPOConfig, fit_c3dpo
 from minic3dm.train import TrainConfig, train_c3dm
 from minic3dm.userdata import UserDataError, load_user_dataset
 
@@ -58,6 +57,8 @@ SHOW = 4  # held-out images drawn in the figures and written as PLY
 PCL_IMAGES = 5  # held-out images scored by d_pcl (ICP with 48 starts costs ~1 s each)
 FULL_SHAPE_POINTS = 2000  # points of each full_shape PLY and of each d_pcl cloud
 ALIGNMENT_IMAGES = 100  # training images the kappa alignment is fitted on
+BANK_IMAGES = 50  # training images the kappa bank of full_shape is drawn from
+TEMPLATE_SEED = 20_000  # template clouds are sampled with other seeds than the ground truth's
 
 
 # ----------------------------------------------------------------------------- options
@@ -139,108 +140,83 @@ def synthetic_data(category: str, n_train: int, n_test: int, image_size: int, se
 
 
 def stack(samples, key: str) -> torch.Tensor:
+    """(N, ...) tensor of ``sample[key]`` over the N samples."""
     return torch.stack([s[key] for s in samples])
 
 
+def teacher_inputs(samples):
+    """(keypoints, visibility, extra) in the teacher's units: orthographic teachers take
+    image-plane coordinates in canonical units (``unproject_orthographic``), perspective ones
+    pixels with ``extra = {"intrinsics": K}`` (N, 3, 3)."""
+    kp, vis, K = stack(samples, "keypoints"), stack(samples, "keypoint_visibility"), stack(samples, "intrinsics")
+    if samples[0]["camera"] == "orthographic":
+        return unproject_orthographic(kp, K), vis, {}
+    return kp, vis, {"intrinsics": K}
+
+
 def fit_teacher(train, n_basis: int | None, seed: int, steps: int | None):
-    """C3DPO on the training keypoints, in the units ``sampling.teacher_predict`` expects."""
-    kp, vis, K = stack(train, "keypoints"), stack(train, "keypoint_visibility"), stack(train, "intrinsics")
+    """C3DPO on the training keypoints (``teacher_inputs``), D = ``n_basis``."""
+    kp, vis, extra = teacher_inputs(train)
     options = dict(n_basis=n_basis, seed=seed, progress=True)
     if steps is not None:
-        from minic3dm.nrsfm import C3DPOConfig
         options["config"] = C3DPOConfig(n_steps=steps, n_refine_steps=steps)
-    if train[0]["camera"] == "orthographic":
-        return fit_c3dpo(unproject_orthographic(kp, K), vis, "orthographic", **options)
-    return fit_c3dpo(kp, vis, K, **options)
+    return fit_c3dpo(kp, vis, extra.get("intrinsics", "orthographic"), **options)
 
 
-@torch.no_grad()
-def predict(model, samples, device, batch: int = 25) -> dict:
-    """The model's outputs on ``samples``: maps read at the input pixels, codes and poses."""
-    keys = ("depth", "points", "kappa", "alpha", "beta", "R", "t")
-    outs = {k: [] for k in keys}
-    for start in range(0, len(samples), batch):
-        rows = samples[start:start + batch]
-        images, masks = stack(rows, "image").to(device), stack(rows, "mask").to(device)
-        out = model.reconstruct(images, masks, stack(rows, "intrinsics").float().to(device))
-        full = upsample_maps(out, tuple(images.shape[-2:]))
-        for k in keys:
-            outs[k].append((full[k] if k in full else getattr(out, k)).cpu())
-    return {k: torch.cat(v) for k, v in outs.items()}
+def predict(model, samples) -> dict:
+    """``c3dm_predictions`` on ``samples`` with their own intrinsics (CPU tensors)."""
+    return c3dm_predictions(model, stack(samples, "image"), stack(samples, "mask"), batch=25,
+                            intrinsics=stack(samples, "intrinsics"))
 
 
-# ----------------------------------------------------------------------------- baselines
-# A local stand-in for the shared baselines (template posed by the GT / predicted pose,
-# C3DPO's sparse keypoints); swap for minic3dm.evaluate.baselines when it lands.
+def kappa_bank(model, train, seed: int) -> torch.Tensor:
+    """(FULL_SHAPE_POINTS, 3) embeddings from the first ``BANK_IMAGES`` training images."""
+    device = next(model.parameters()).device
+    images, masks = stack(train[:BANK_IMAGES], "image"), stack(train[:BANK_IMAGES], "mask")
+    return model.kappa_bank(images.to(device), masks.to(device), FULL_SHAPE_POINTS, torch.Generator().manual_seed(seed))
 
 
-def _teacher_frame(category, teacher):
-    """Similarity (s, M, c) with ``teacher mean shape ~ s M (template keypoints) + c``."""
-    template_kp = category.keypoints_on(category.template_mesh()[0])
-    M, c, s = procrustes(template_kp[None].double(), teacher.basis[0][None].double().cpu(), allow_scale=True,
-                         allow_reflection=True)
-    return float(s[0]), M[0].float(), c[0].float()
+# ----------------------------------------------------------------------------- evaluation
 
 
-def _template_depth(category, R, t, K, camera, size, mask, frame=None) -> torch.Tensor:
-    """(B, 1, H, W) depth of the template posed by R, t; mask pixels it misses take the
-    depth of the nearest pixel it covers."""
-    from data_synth.raster import rasterize
-
-    V, faces = category.template_mesh()
-    if frame is not None:
-        s, M, c = frame
-        V = s * V @ M.T + c
-    depth = rasterize(V[None] @ R.transpose(1, 2) + t[:, None], faces, K, camera, size).depth[:, None]
-    for b in range(len(depth)):
-        covered = (depth[b, 0] > 0).numpy()
-        if covered.any():
-            _, (i, j) = ndimage.distance_transform_edt(~covered, return_indices=True)
-            depth[b, 0] = depth[b, 0][torch.from_numpy(i), torch.from_numpy(j)]
-    return depth * mask
-
-
-def kappa_alignment(model, train, device) -> torch.Tensor:
+def kappa_alignment(model, train) -> torch.Tensor:
     """(3, 3) orthogonal Q taking the model's kappa frame to the ground truth's, fitted on
     the first ``ALIGNMENT_IMAGES`` training images (``fit_kappa_alignment``)."""
     align = train[:ALIGNMENT_IMAGES]
-    Q = fit_kappa_alignment(predict(model, align, device)["kappa"], stack(align, "kappa"), stack(align, "mask"))
+    Q = fit_kappa_alignment(predict(model, align)["kappa"], stack(align, "kappa"), stack(align, "mask"))
     return torch.from_numpy(Q).float()
 
 
-def evaluate(model, teacher, category, train, test, pred, Q, device) -> list[dict]:
+def evaluate(model, teacher, category, train, test, pred, Q) -> list[dict]:
     """Rows of the results table (the metrics the data's ground truth allows); Q from
-    ``kappa_alignment`` (None without ground truth)."""
-    rows = {"C3DM": {}}
+    ``kappa_alignment`` (None without ground truth). Baselines: ``minic3dm.evaluate.baselines``;
+    ground-truth clouds normalised isotropically, as there (``gt_cloud(per_axis=False)``)."""
     if Q is None or "depth" not in test[0]:
         return [{"method": "C3DM"}]
+    rows = {"C3DM": {}}
     mask, gt_depth = stack(test, "mask"), stack(test, "depth")
     flip = test[0]["camera"] == "orthographic"
     score_depth = lambda d: float(d_depth(d, gt_depth, mask, flip=flip, relative=True).mean())
     rows["C3DM"]["d_depth"] = score_depth(pred["depth"])
     rows["C3DM"]["kappa err"] = canonical_map_error(pred["kappa"], stack(test, "kappa"), mask, alignment=Q)
     if category is not None:
-        K, size, camera = stack(test, "intrinsics"), mask.shape[-1], test[0]["camera"]
+        K, camera = stack(test, "intrinsics"), test[0]["camera"]
         rows["template @ GT pose"] = {"d_depth": score_depth(
-            _template_depth(category, stack(test, "R"), stack(test, "t"), K, camera, size, mask))}
-        rows["template @ pred pose"] = {"d_depth": score_depth(_template_depth(
-            category, pred["R"], pred["t"], K, camera, size, mask, _teacher_frame(category, teacher)))}
+            mean_shape_depth(category, stack(test, "R"), stack(test, "t"), K, camera, mask))}
+        rows["template @ pred pose"] = {"d_depth": score_depth(mean_shape_depth(
+            category, pred["R"], pred["t"], K, camera, mask, frame=teacher_frame(category, teacher)))}
     if "mesh_vertices" in test[0]:
         shown = test[:PCL_IMAGES]
-        bank = model.kappa_bank(stack(train[:50], "image").to(device), stack(train[:50], "mask").to(device),
-                                FULL_SHAPE_POINTS, torch.Generator().manual_seed(0))
-        cloud = model.full_shape(pred["alpha"][:PCL_IMAGES].to(device), pred["R"][:PCL_IMAGES].to(device), bank).cpu()
-        sparse = teacher_predict(teacher, stack(shown, "keypoints"), stack(shown, "keypoint_visibility"),
-                                 stack(shown, "intrinsics").float(), shown[0]["camera"])
-        basis = teacher.basis.detach().float().cpu()  # (D+1, K, 3)
-        lifted = basis[0] + torch.einsum("nd,dkj->nkj", sparse[0], basis[1:])  # (n, K, 3), Eq. (1) at keypoints
-        clouds = {"C3DM": cloud, "C3DPO keypoints": lifted}
+        kp, vis, extra = teacher_inputs(shown)
+        clouds = {"C3DM": c3dm_clouds(model, stack(shown, "image"), stack(shown, "mask"), kappa_bank(model, train, 0),
+                                      intrinsics=stack(shown, "intrinsics")),
+                  "C3DPO keypoints": keypoint_clouds(teacher.predict(kp, vis, **extra))}
         if category is not None:
-            V, faces = category.template_mesh()
-            clouds["template"] = [sample_mesh_points(V, faces, FULL_SHAPE_POINTS)] * len(shown)
+            clouds["template"] = [template_points(category, FULL_SHAPE_POINTS, seed=TEMPLATE_SEED + n)
+                                  for n in range(len(shown))]
         scores = {k: [] for k in clouds}
         for n, s in enumerate(tqdm(shown, desc="d_pcl")):
-            gt = normalise_gt_points(sample_mesh_points(s["mesh_vertices"], s["mesh_faces"], FULL_SHAPE_POINTS, n))
+            gt = gt_cloud(s["mesh_vertices"], s["mesh_faces"], FULL_SHAPE_POINTS, seed=n, per_axis=False)
             for name, c in clouds.items():
                 scores[name].append(d_pcl(c[n], gt))
         for name, values in scores.items():
@@ -249,6 +225,7 @@ def evaluate(model, teacher, category, train, test, pred, Q, device) -> list[dic
 
 
 def table(rows: list[dict], camera: str, n_test: int) -> str:
+    """The rows of ``evaluate`` as a markdown table ("-" where a method has no value)."""
     columns = {"d_depth": "d_depth (flip)" if camera == "orthographic" else "d_depth",
                "kappa err": "kappa err (deg)", "d_pcl": f"d_pcl ({min(PCL_IMAGES, n_test)} images)"}
     lines = ["| method | " + " | ".join(columns.values()) + " |", "|---|" + "---:|" * len(columns)]
@@ -261,6 +238,7 @@ def table(rows: list[dict], camera: str, n_test: int) -> str:
 
 
 def _rgb(image: torch.Tensor) -> np.ndarray:
+    """(3, H, W) tensor -> (H, W, 3) array in [0, 1] for matplotlib."""
     return image.permute(1, 2, 0).clamp(0, 1).numpy()
 
 
@@ -285,8 +263,7 @@ def write_outputs(out: Path, model, train, test, pred, Q, device) -> list[Path]:
         titles.append(["input", "predicted kappa" + ("" if Q is None else " (aligned)"), "ground-truth kappa"])
     figure("canonical_maps.png", rows, titles)
 
-    bank = model.kappa_bank(stack(train[:50], "image").to(device), stack(train[:50], "mask").to(device),
-                            FULL_SHAPE_POINTS, torch.Generator().manual_seed(1))
+    bank = kappa_bank(model, train, 1)
     with torch.no_grad():
         full = model.full_shape(pred["alpha"][:n].to(device), pred["R"][:n].to(device), bank, pred["t"][:n].to(device))
         full_rgb = model.C(bank.expand(n, -1, -1), pred["beta"][:n].to(device))
@@ -334,9 +311,9 @@ def main(argv=None) -> dict:
     config = TrainConfig(max_steps=args.steps, max_minutes=None if args.steps else args.minutes, seed=args.seed,
                          device=args.device, fresh_pool=0, progress=True)
     model = train_c3dm(train, teacher, config)
-    pred = predict(model, test, args.device)
-    Q = kappa_alignment(model, train, args.device) if "kappa" in train[0] else None
-    rows = evaluate(model, teacher, category, train, test, pred, Q, args.device)
+    pred = predict(model, test)
+    Q = kappa_alignment(model, train) if "kappa" in train[0] else None
+    rows = evaluate(model, teacher, category, train, test, pred, Q)
     args.out.mkdir(parents=True, exist_ok=True)
     files = write_outputs(args.out, model, train, test, pred, Q, args.device)
     text = table(rows, train[0]["camera"], len(test))
@@ -345,9 +322,9 @@ def main(argv=None) -> dict:
              f"images; demo wall time {minutes:.1f} min")
     if "depth" not in test[0]:
         notes += "; no ground truth (ground_truth.npz) in the data, so no metrics"
-    (args.out / "results.md").write_text(text + "\n\n" + notes + "\n")
-    (args.out / "metrics.json").write_text(json.dumps({"rows": rows, "steps": len(model.history),
-                                                       "minutes": minutes}, indent=2))
+    write_text(args.out / "results.md", text + "\n\n" + notes + "\n")
+    write_text(args.out / "metrics.json", json.dumps({"rows": rows, "steps": len(model.history), "minutes": minutes},
+                                                     indent=2))
     print(text + "\n\n" + notes)
     print(f"wrote {len(files) + 2} files to {args.out}/")
     return {"rows": rows, "files": files + [args.out / "results.md", args.out / "metrics.json"]}

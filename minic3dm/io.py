@@ -1,4 +1,4 @@
-"""Files the demo hands to other programs: PLY point clouds (MeshLab, trimesh) and PNG images.
+"""Files the demo hands to other programs: PLY point clouds (MeshLab, trimesh), PNG images, text.
 
 Every writer is atomic: it writes ``path + ".tmp"`` and moves it over ``path`` with
 ``os.replace``, so an interrupted run never leaves a half-written file that a viewer would
@@ -12,6 +12,7 @@ Blender and ``trimesh.load`` all read it; no faces are written (a point cloud).
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -76,6 +77,13 @@ def write_ply(path, points, colors=None) -> None:
             f.write(vertices.tobytes())
 
     _replace_atomically(path, write)
+
+
+def write_text(path, text: str) -> None:
+    """Writes ``text`` (UTF-8) to ``path``, atomically."""
+    if not isinstance(text, str):
+        raise ValueError(f"text must be a str, got {type(text).__name__}")
+    _replace_atomically(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
 
 
 def save_png(path, image) -> None:

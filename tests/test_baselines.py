@@ -148,6 +148,14 @@ def test_c3dm_cloud_at_its_own_pixels_is_its_depth_map():
     pred = c3dm_predictions(model, images, masks, batch=1)
     assert pred["depth"].shape == (2, 1, 32, 32) and pred["kappa"].shape == (2, 3, 32, 32)
     assert torch.allclose(pred["R"], out.R) and pred["alpha"].shape == (2, 3)
+    assert torch.equal(pred["points"][:, 2:3], pred["depth"]) and pred["beta"].shape == (2, model.config.D_beta)
+    Ks = torch.from_numpy(data.arrays["intrinsics"])  # (2, 3, 3), equal to the stored K
+    with_K = c3dm_predictions(model, images, masks, batch=1, intrinsics=Ks)
+    assert all(torch.allclose(with_K[k], pred[k], atol=1e-5) for k in pred)
+    farther = c3dm_predictions(model, images, masks, intrinsics=Ks * torch.tensor([2.0, 2.0, 1.0])[:, None])
+    assert not torch.allclose(farther["t"], pred["t"])  # the per-image K reaches the translation solve
+    with pytest.raises(ValueError, match="intrinsics"):
+        c3dm_predictions(model, images, masks, intrinsics=Ks[:1])
     with pytest.raises(ValueError, match="batch"):
         c3dm_clouds(model, images, masks, bank, batch=0)
 

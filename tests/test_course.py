@@ -1,17 +1,19 @@
-"""The exercise tooling on a three-exercise fixture notebook: student versions, execution, grading.
+"""The exercise tooling on a three-exercise fixture notebook: student versions, execution, grading;
+and, read without executing them (the test command runs them), the real course notebooks.
 
 Kernel start-up dominates, so only two kernels run: the student notebook executed strictly,
 and one notebook that chains the solution, student and one-wrong versions, graded through
 the command line and split into its three parts.
 """
 import json
+import re
 from pathlib import Path
 
 import nbformat
 import pytest
 from nbclient.exceptions import CellExecutionError
 
-from minic3dm import course
+from minic3dm import checks, course
 
 FIXTURE = Path(__file__).parent / "fixtures" / "exercises_solution.ipynb"
 IDS = ["pseudo_huber", "chamfer", "rotation_distance"]
@@ -71,6 +73,12 @@ def test_refuses_to_overwrite_sources_or_write_into_notebooks(tmp_path):
         course.strip_solutions("    ### BEGIN SOLUTION\n    x = 1", "x")
 
 
+def test_check_rejects_a_bad_timeout(capsys):
+    with pytest.raises(SystemExit):
+        course.main(["check", str(FIXTURE), "--timeout", "0"])
+    assert "argument --timeout: must be > 0" in capsys.readouterr().err
+
+
 def test_student_notebook_stops_at_the_first_exercise(student):
     with pytest.raises(CellExecutionError) as error:
         course.execute(student, timeout=120, allow_errors=False)
@@ -120,3 +128,68 @@ def test_exercise_ids_from_metadata_or_call():
     assert course.check_cell_id(cell) == "chamfer"
     cell.metadata = {"nbgrader": {"grade_id": "d_depth-check"}}
     assert course.check_cell_id(cell) == "d_depth"
+
+
+# ----------------------------------------------------------------------------- the real course notebooks
+
+HEADER = re.compile(r"\*\*Exercise (\w+) \((core|stretch), ~(\d+) min\)\*\*")
+GUIDE_ROW = re.compile(r"^\| `(\w+)` \| (\d\d) \| (core|stretch) \| (\d+) min \|", re.M)
+
+
+def solution_cells(nb):
+    """(index, exercise id) of every cell with a solution region."""
+    return [(i, course._grade_id(c, "-solution")) for i, c in enumerate(nb.cells)
+            if c.cell_type == "code" and any(l.strip() == course.BEGIN for l in c.source.splitlines())]
+
+
+def test_course_notebooks_follow_the_exercise_contract():
+    seen = []
+    for path in course.default_notebooks():
+        nb = nbformat.read(path, as_version=4)
+        headers = {m[0] for c in nb.cells if c.cell_type == "markdown" for m in HEADER.findall(c.source)}
+        for i, exercise in solution_cells(nb):
+            assert nb.cells[i].metadata["nbgrader"] == {"grade": False, "solution": True, "locked": False,
+                                                        "grade_id": f"{exercise}-solution", "schema_version": 3}
+            check = nb.cells[i + 1]
+            assert re.fullmatch(rf'checks\.check\("{exercise}", \w+\)', check.source.strip()), (path.name, check.source)
+            assert check.metadata["nbgrader"] == {"grade": True, "solution": False, "locked": True, "points": 1,
+                                                  "grade_id": f"{exercise}-check", "schema_version": 3}
+            assert exercise in headers, f"{path.name}: no **Exercise {exercise} (...)** header"
+            seen.append(exercise)
+    assert sorted(seen) == sorted(checks.EXERCISES)  # each exercise exactly once
+
+
+def test_course_student_notebooks_have_no_solution_code(tmp_path):
+    sources = course.default_notebooks()
+    written = course.write_exercises(tmp_path, sources)
+    assert [p.name for p in written] == [p.name for p in sources]
+    for src, out in zip(sources, written):
+        nb, stub = nbformat.read(src, as_version=4), nbformat.read(out, as_version=4)
+        stubs = dict(solution_cells(nb))
+        assert len(nb.cells) == len(stub.cells)
+        for i, (a, b) in enumerate(zip(nb.cells, stub.cells)):
+            kept, inside = [], False
+            for line in a.source.splitlines():
+                if line.strip() in (course.BEGIN, course.END):
+                    inside = line.strip() == course.BEGIN
+                elif not inside:
+                    kept.append(line)
+            lines = b.source.splitlines()
+            raised = [l for l in lines if l.strip().startswith("raise NotImplementedError(")]
+            assert len(raised) == (1 if i in stubs else 0), f"{src.name}: cell {i}"
+            if i in stubs:
+                assert f'Exercise {stubs[i]}: ' in raised[0]
+            assert [l for l in lines if l not in raised] == kept, f"{src.name}: cell {i} differs beyond its solution"
+
+
+def test_instructor_guide_lists_each_exercise_as_its_notebook_does():
+    guide = {row[0]: (row[1], row[2], int(row[3]))
+             for row in GUIDE_ROW.findall((course.NOTEBOOKS_DIR / "INSTRUCTORS.md").read_text())}
+    notebooks = {}
+    for path in course.default_notebooks():
+        nb = nbformat.read(path, as_version=4)
+        for c in nb.cells:
+            if c.cell_type == "markdown":
+                for exercise, level, minutes in HEADER.findall(c.source):
+                    notebooks[exercise] = (path.name[:2], level, int(minutes))
+    assert guide == notebooks

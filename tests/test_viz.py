@@ -7,7 +7,7 @@ import trimesh
 
 from data_synth import make_dataset
 from minic3dm import viz
-from minic3dm.io import save_png, write_ply
+from minic3dm.io import save_png, write_ply, write_text
 
 
 def visible_points(sample):
@@ -125,3 +125,14 @@ def test_save_png_round_trip(tmp_path):
     np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / "a.png")), image)
     with pytest.raises(ValueError, match="in \\[0, 1\\]"):
         save_png(tmp_path / "b.png", np.full((4, 4), 2.0))
+
+
+def test_write_text_replaces_the_file_atomically(tmp_path):
+    path = tmp_path / "results.md"
+    write_text(path, "old")
+    write_text(path, "| method |\n")
+    assert path.read_text() == "| method |\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.md"]  # no temporary file left
+    with pytest.raises(ValueError, match="text must be a str"):
+        write_text(path, b"bytes")
+    assert path.read_text() == "| method |\n"

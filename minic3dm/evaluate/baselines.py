@@ -252,44 +252,51 @@ def rigid_teacher(teacher) -> RigidTeacher:
     return RigidTeacher(teacher)
 
 
-def _batches(model, images: torch.Tensor, masks: torch.Tensor, batch: int):
+def _batches(model, images: torch.Tensor, masks: torch.Tensor, batch: int, intrinsics: torch.Tensor | None = None):
     if not isinstance(batch, int) or batch < 1:
         raise ValueError(f"batch must be an int >= 1, got {batch!r}")
+    if intrinsics is not None and tuple(intrinsics.shape) not in ((3, 3), (images.shape[0], 3, 3)):
+        raise ValueError(f"intrinsics must be None, (3, 3) or (B, 3, 3) with B = {images.shape[0]}, "
+                         f"got {tuple(intrinsics.shape)}")
     device = next(model.parameters()).device
     for start in range(0, images.shape[0], batch):
-        yield model.reconstruct(images[start:start + batch].to(device), masks[start:start + batch].to(device))
+        K = None if intrinsics is None else (intrinsics if intrinsics.dim() == 2 else intrinsics[start:start + batch])
+        yield model.reconstruct(images[start:start + batch].to(device), masks[start:start + batch].to(device),
+                                None if K is None else K.float().to(device))
 
 
 @torch.no_grad()
-def c3dm_predictions(model, images: torch.Tensor, masks: torch.Tensor, batch: int = 50) -> dict[str, torch.Tensor]:
+def c3dm_predictions(model, images: torch.Tensor, masks: torch.Tensor, batch: int = 50,
+                     intrinsics: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """A trained C3DM's per-image outputs at the input resolution (``upsample_maps``), on the CPU.
 
     Args:
         model: a ``C3DM``; images: (B, 3, H, W); masks: (B, 1, H, W) bool; batch: images per pass.
+        intrinsics: None (the model's stored camera) or (3, 3) / (B, 3, 3) K of the images.
 
     Returns:
-        dict: ``depth`` (B, 1, H, W) (for ``d_depth``), ``kappa`` (B, 3, H, W) (for
-        ``canonical_map_error``), ``R`` (B, 3, 3), ``t`` (B, 3), ``alpha`` (B, D).
+        dict: ``depth`` (B, 1, H, W) (for ``d_depth``), ``points`` (B, 3, H, W) camera frame,
+        ``kappa`` (B, 3, H, W) (for ``canonical_map_error``), ``R`` (B, 3, 3), ``t`` (B, 3),
+        ``alpha`` (B, D), ``beta`` (B, D_beta) (the texture code).
     """
     size = tuple(images.shape[-2:])
-    outs = {k: [] for k in ("depth", "kappa", "R", "t", "alpha")}
-    for out in _batches(model, images, masks, batch):
+    outs = {k: [] for k in ("depth", "points", "kappa", "R", "t", "alpha", "beta")}
+    for out in _batches(model, images, masks, batch, intrinsics):
         full = upsample_maps(out, size)
-        for k, v in (("depth", full["depth"]), ("kappa", full["kappa"]), ("R", out.R), ("t", out.t),
-                     ("alpha", out.alpha)):
-            outs[k].append(v.cpu())
+        for k in outs:
+            outs[k].append((full[k] if k in full else getattr(out, k)).cpu())
     return {k: torch.cat(v) for k, v in outs.items()}
 
 
 @torch.no_grad()
 def c3dm_clouds(model, images: torch.Tensor, masks: torch.Tensor, kappa_bank: torch.Tensor,
-                batch: int = 50) -> torch.Tensor:
+                batch: int = 50, intrinsics: torch.Tensor | None = None) -> torch.Tensor:
     """Sec. 4 "Benchmarks": each image's 360 deg cloud ``{R B(kappa) [1; alpha] + t : kappa in bank}``.
 
     Args:
         model: a ``C3DM``; images: (B, 3, H, W); masks: (B, 1, H, W) bool.
         kappa_bank: (M, 3) embeddings from training images (``model.kappa_bank``).
-        batch: images per pass.
+        batch: images per pass; intrinsics: as ``c3dm_predictions`` (they set t).
 
     Returns:
         (B, M, 3) camera-frame points on the CPU, for ``d_pcl`` against ``gt_cloud``.
@@ -297,7 +304,7 @@ def c3dm_clouds(model, images: torch.Tensor, masks: torch.Tensor, kappa_bank: to
     device = next(model.parameters()).device
     bank = kappa_bank.to(device)
     return torch.cat([model.full_shape(out.alpha, out.R, bank, out.t).cpu()
-                      for out in _batches(model, images, masks, batch)])
+                      for out in _batches(model, images, masks, batch, intrinsics)])
 
 
 def gt_cloud(mesh_vertices, faces, n: int, seed: int = 0, per_axis: bool = False, R=None, t=None) -> np.ndarray:
