@@ -9,10 +9,13 @@ Conventions:
   ``d_pcl`` (``minic3dm.evaluate.alignment``) aligns first; ``align_for_pcl`` exposes that
   alignment so the F-score can be computed on the same aligned cloud.
 
-Ground truth (App. E): points are sampled uniformly on the ground-truth surface
-(``sample_mesh_points``) and normalised to zero mean and unit variance per axis
-(``normalise_gt_points``). The CALLER (benchmark) applies both to the ground truth once;
-``d_pcl`` never changes the ground truth beyond centring it.
+Ground truth: points are sampled uniformly on the ground-truth surface
+(``sample_mesh_points``) and normalised (``normalise_gt_points``). The CALLER (benchmark)
+applies both to the ground truth once; ``d_pcl`` never changes the ground truth beyond
+centring it. App. E normalises to unit variance per axis (``per_axis=True``); the project's
+headline numbers use ``per_axis=False`` (isotropic) and report the per-axis variant beside
+it, because per-axis scaling does not commute with rotation (``baselines``' docstring and
+``baselines.gt_cloud``).
 """
 from __future__ import annotations
 
