@@ -4,7 +4,8 @@ Setting (per category, per seed):
 1. Data: ``data_synth.make_dataset(category, n_train, seed=1000 + seed)`` for training and a
    fixed held-out set ``make_dataset(category, n_test, seed=7)`` of other instances, 64 x 64.
 2. Teacher: ``fit_c3dpo`` on the training keypoints only (orthographic: image-plane units from
-   ``unproject_orthographic``; perspective: pixels and K), ``n_basis`` = ``--n-basis``.
+   ``unproject_orthographic``; perspective: pixels and K), ``n_basis`` = ``--n-basis``
+   (default ``TEACHER_BASIS``).
 3. C3DM: ``train_c3dm`` for ``--minutes`` of wall-clock training (rendering, teacher fit and
    evaluation not counted; ``--steps`` trains a fixed number of steps instead, which makes
    ablations comparable on a shared machine), fresh samples on by default (``--fresh-pool``; 0 trains on the
@@ -63,8 +64,15 @@ SECTION = "## C3DM: {category}"
 TEST_SEED = 7
 # App. F: the mask loss for faces, not cars; w_R and w_emb_align from App. F's grid {1, 10},
 # picked on 800-step runs (cars: 10 and 10 improved every metric; faces: 10 for emb-align
-# doubled the canonical-map error, so 1 and 1).
+# doubled the canonical-map error, so 1 and 1). The car pick was made with the D = 5 teacher
+# (see TEACHER_BASIS) and not re-checked with D = 3.
 CATEGORY_WEIGHTS = {"car": {"w_R": 10.0, "w_emb_align": 10.0}, "face": {"w_mask": 1.0}}
+# The teacher's basis size D. Car: 3, not the world's 5 deformation modes: with D = 5 the
+# C3DPO fit absorbs part of the viewpoint into the shape codes (rotation error of R* after the
+# best frame alignment 26.7 deg mean, 21.3 median, 35-43 deg on side views; 2000 images,
+# seed 0), with D = 3 it is 2.4 deg (median 1.5; D = 2: 2.7). Face: the category's n_alpha (7;
+# D = 6 measured 1.7 deg).
+TEACHER_BASIS = {"car": 3, "face": None}
 ABLATIONS = {
     "no repro": ("weights", {"w_repro": 0.0}),
     "no percep": ("weights", {"w_percep": 0.0}),
@@ -227,10 +235,11 @@ def main():
                         help="seeds of the ablation runs (default: the first of --seeds)")
     parser.add_argument("--n-train", type=int, default=2000)
     parser.add_argument("--n-test", type=int, default=200)
-    parser.add_argument("--n-basis", type=int, default=None, help="teacher basis size D (default: category's)")
+    parser.add_argument("--n-basis", type=int, default=None,
+                        help="teacher basis size D (default: TEACHER_BASIS, else the category's n_alpha)")
     parser.add_argument("--fresh-pool", type=int, default=200, help="samples per fresh pool; 0: fixed training set")
     parser.add_argument("--fresh-every", type=int, default=40, help="steps between fresh pools")
-    parser.add_argument("--predict-refine-steps", type=int, default=300,
+    parser.add_argument("--predict-refine-steps", type=int, default=100,
                         help="refinement steps of teacher.predict on fresh pools (the fit keeps its own)")
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1)
@@ -240,7 +249,7 @@ def main():
     torch.set_num_threads(args.threads)
 
     category = get_category(args.category)
-    n_basis = args.n_basis or category.n_alpha
+    n_basis = args.n_basis or TEACHER_BASIS[args.category] or category.n_alpha
     test = make_dataset(category, args.n_test, seed=TEST_SEED, image_size=args.image_size, progress=False)
     rows = []
     variants = ["full"] + ([v for v in ABLATIONS if v != "no mask" or CATEGORY_WEIGHTS[args.category].get("w_mask")]
@@ -251,7 +260,8 @@ def main():
         start = time.monotonic()
         teacher = fit_teacher(train, n_basis, seed)
         # predict() refines each fresh pool's lifting for n_refine_steps: fewer steps for the
-        # pools (300 instead of 1500 lose ~1 deg of rotation accuracy, at a fifth of the time).
+        # pools. 100 instead of 1500: face R* error 1.7 deg either way, car (D = 5) 29.2 vs
+        # 28.1 deg, at 1.0 s instead of 5.5 s per 200 car samples (300 fresh samples, seed 1e9+5).
         teacher = dataclasses.replace(teacher, config=dataclasses.replace(
             teacher.config, n_refine_steps=args.predict_refine_steps))
         print(f"[{args.category} seed {seed}] teacher fitted in {(time.monotonic() - start) / 60:.1f} min",

@@ -74,8 +74,15 @@ class C3DMConfig:
         D: number of shape basis vectors (alpha's size); must equal the teacher's. Paper: 10.
         D_beta: texture code size D'. Paper: 128; 16 suffices for the synthetic textures.
         image_size: H = W of the input images (divisible by 16); the maps have H/2.
-        widths: channels of the four backbone stages.
-        fused_channels: channels of the hypercolumn that feeds Phi.
+        widths: channels of the four backbone stages. Ours: (16, 32, 64, 128), the first
+            stages narrow because they run at H/2 and H/4, where convolutions cost most.
+        fused_channels: channels of the hypercolumn that feeds Phi. Ours: 32.
+            Measured (800 steps, fresh pools, seed 0, C3DPO teachers, against widths
+            (32, 64, 96, 128) and 64 channels): backbone + Phi forward/backward 0.08 instead of
+            0.15 CPU s per batch of 10; face kappa error 12.7 vs 18.6 deg, rotation error
+            6.4 vs 7.6 deg, d_depth 0.373 vs 0.364; car (D = 3 teacher) rotation error 20 vs
+            42 deg, kappa error 33 vs 60 deg (the wider net's rotation head had not started
+            to learn by then).
         phi_hidden: hidden channels of Phi (a 3x3 conv at H/2: the costliest layer per channel).
         head_hidden: hidden width of the global heads.
         mlp_hidden: width of the basis and texture MLPs B and C. 64: at 128 these per-pixel
@@ -88,8 +95,8 @@ class C3DMConfig:
     D: int = 10
     D_beta: int = 16
     image_size: int = 64
-    widths: tuple[int, ...] = (32, 64, 96, 128)
-    fused_channels: int = 64
+    widths: tuple[int, ...] = (16, 32, 64, 128)
+    fused_channels: int = 32
     phi_hidden: int = 32
     head_hidden: int = 128
     mlp_hidden: int = 64
@@ -123,7 +130,8 @@ class C3DMOutput:
 
     Attributes:
         kappa: (B, 3, H', W') canonical map, unit vectors (Phi).
-        basis: (B, 3, D+1, H', W') B(kappa): column 0 the mean shape, 1..D the basis vectors.
+        basis: (B, 3, D+1, H', W') B(kappa): column 0 the mean shape, 1..D the basis vectors;
+            evaluated on ``basis_support`` only (0 elsewhere, so X is 0 and points equal t there).
         alpha: (B, D) shape codes; beta: (B, D') texture codes; R: (B, 3, 3) rotations.
         t: (B, 3) translation solved in closed form over the mask (Eq. 5 / App. C Eq. 17).
         X: (B, 3, H', W') viewpoint-free points, Eq. (1).
@@ -170,6 +178,22 @@ def upsample_maps(out: C3DMOutput, size: tuple[int, int]) -> dict[str, torch.Ten
 
     points = read(out.points)
     return {"points": points, "depth": points[:, 2:3], "kappa": F.normalize(read(out.kappa), dim=1, eps=1e-8)}
+
+
+def basis_support(masks: torch.Tensor, map_size: tuple[int, int]) -> torch.Tensor:
+    """The map pixels where ``C3DM.forward`` evaluates B(kappa): (B, 1, H', W') bool.
+
+    Every map pixel that covers any input mask pixel, dilated by one map pixel, so that a
+    bilinear read at any mask pixel of the input (a keypoint in Eq. 4, ``upsample_maps``)
+    touches only evaluated pixels. Off the object nothing reads the basis, and evaluating
+    the per-pixel MLP only here makes a training step much cheaper (a car covers ~17% of
+    the map, ~28% with this margin).
+
+    Args:
+        masks: (B, 1, H, W) bool input masks; map_size: (H', W').
+    """
+    covered = F.adaptive_max_pool2d(masks.float(), map_size)  # any input mask pixel inside
+    return F.max_pool2d(covered, 3, stride=1, padding=1) > 0
 
 
 def solve_translation(X: torch.Tensor, R: torch.Tensor, mask: torch.Tensor, K: torch.Tensor,
@@ -257,7 +281,7 @@ class C3DM(nn.Module):
         kappa = self.phi(fused)  # (B, 3, H', W')
         mask = check_masks(masks, B, tuple(kappa.shape[-2:]))  # (B, 1, H', W')
         alpha, beta, R = self.heads(self._last_stage.flatten(1))
-        basis = self.B(kappa)  # (B, 3, D+1, H', W')
+        basis = self.B(kappa, basis_support(masks, tuple(kappa.shape[-2:])))  # (B, 3, D+1, H', W')
         X = deform(basis, alpha)  # (B, 3, H', W'), Eq. (1)
         t = solve_translation(X, R, mask, K, camera_model, (H, W), self.config.ortho_distance)
         points = torch.einsum("bij,bjhw->bihw", R, X) + t[:, :, None, None]  # Eq. (2)

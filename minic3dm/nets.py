@@ -66,7 +66,7 @@ class Backbone(nn.Module):
         fused_channels: channels Cf of the fused map.
     """
 
-    def __init__(self, widths: tuple[int, ...] = (32, 64, 96, 128), fused_channels: int = 64):
+    def __init__(self, widths: tuple[int, ...] = (16, 32, 64, 128), fused_channels: int = 32):
         super().__init__()
         self.stages = nn.ModuleList()
         c_in = 4
@@ -100,7 +100,7 @@ class Backbone(nn.Module):
 class CanonicalMapHead(nn.Module):
     """Phi (Sec. 3.1): fused features -> canonical map ``kappa``, unit norm per pixel."""
 
-    def __init__(self, in_channels: int = 64, hidden: int = 64):
+    def __init__(self, in_channels: int = 32, hidden: int = 32):
         super().__init__()
         self.net = nn.Sequential(_conv_block(in_channels, hidden), nn.Conv2d(hidden, 3, 1))
 
@@ -187,6 +187,28 @@ def _check_kappa(kappa: torch.Tensor) -> None:
                          f"{tuple(kappa.shape)} {kappa.dtype}")
 
 
+def _check_support(support, kappa: torch.Tensor) -> None:
+    B, _, Hp, Wp = kappa.shape
+    if not isinstance(support, torch.Tensor) or support.dtype != torch.bool or tuple(support.shape) != (B, 1, Hp, Wp):
+        got = tuple(support.shape) if isinstance(support, torch.Tensor) else type(support).__name__
+        raise ValueError(f"support must be a bool tensor of shape (B, 1, H', W') = ({B}, 1, {Hp}, {Wp}), got {got}")
+
+
+def _per_pixel(mlp, points: torch.Tensor, support: torch.Tensor | None) -> torch.Tensor:
+    """``mlp`` on the pixels of a (B, H', W', C) map, only where ``support`` (B, 1, H', W') holds.
+
+    The per-pixel MLPs are the costliest part of a training step on the CPU, and the losses
+    read them only on (or next to) the object: a car covers ~17% of the map. Pixels off the
+    support get 0.
+    """
+    if support is None:
+        return mlp(points)
+    keep = support[:, 0]  # (B, H', W')
+    values = mlp(points[keep])  # (P, out)
+    out = values.new_zeros(points.shape[:-1] + values.shape[-1:])
+    return out.index_put((keep,), values)
+
+
 class BasisMLP(nn.Module):
     """B(kappa) (Sec. 3.1, Eq. 1): per-point mean shape and D basis vectors.
 
@@ -194,6 +216,8 @@ class BasisMLP(nn.Module):
     columns 1..D, so ``X = B @ [1; alpha]`` (the C3DPO teacher's ``(D+1, K, 3)`` basis
     transposed). A 4-D input is a map ``(B, 3, H', W')`` and gives ``(B, 3, D+1, H', W')``;
     any other input is a point set ``(..., N, 3)`` and gives ``(..., N, 3, D+1)``.
+    For a map, an optional ``support`` (B, 1, H', W') bool restricts the evaluation to those
+    pixels; the basis is 0 elsewhere.
     """
 
     def __init__(self, D: int = 10, hidden: int = 128):
@@ -201,12 +225,16 @@ class BasisMLP(nn.Module):
         self.D = D
         self.mlp = PointMLP(3, 3 * (D + 1), hidden)
 
-    def forward(self, kappa: torch.Tensor) -> torch.Tensor:
+    def forward(self, kappa: torch.Tensor, support: torch.Tensor | None = None) -> torch.Tensor:
         _check_kappa(kappa)
         if kappa.dim() == 4:
-            out = self.mlp(kappa.permute(0, 2, 3, 1))  # (B, H', W', 3(D+1))
+            if support is not None:
+                _check_support(support, kappa)
+            out = _per_pixel(self.mlp, kappa.permute(0, 2, 3, 1), support)  # (B, H', W', 3(D+1))
             B, Hp, Wp, _ = out.shape
             return out.reshape(B, Hp, Wp, 3, self.D + 1).permute(0, 3, 4, 1, 2)
+        if support is not None:
+            raise ValueError("support applies to kappa maps (B, 3, H', W') only")
         return self.mlp(kappa).unflatten(-1, (3, self.D + 1))
 
 
@@ -215,7 +243,8 @@ class TextureMLP(nn.Module):
 
     Input per point: ``concat(kappa, beta)``; output RGB in [0, 1] (sigmoid). A 4-D kappa is
     a map ``(B, 3, H', W')`` -> ``(B, 3, H', W')``; otherwise points ``(B, N, 3)`` ->
-    ``(B, N, 3)``. ``beta`` is ``(B, D')`` in both cases.
+    ``(B, N, 3)``. ``beta`` is ``(B, D')`` in both cases. For a map, an optional ``support``
+    (B, 1, H', W') bool restricts the evaluation to those pixels (0 elsewhere).
     """
 
     def __init__(self, D_beta: int = 16, hidden: int = 128):
@@ -223,7 +252,7 @@ class TextureMLP(nn.Module):
         self.D_beta = D_beta
         self.mlp = PointMLP(3 + D_beta, 3, hidden)
 
-    def forward(self, kappa: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    def forward(self, kappa: torch.Tensor, beta: torch.Tensor, support: torch.Tensor | None = None) -> torch.Tensor:
         _check_kappa(kappa)
         is_map = kappa.dim() == 4
         if not is_map and kappa.dim() != 3:
@@ -233,7 +262,12 @@ class TextureMLP(nn.Module):
             raise ValueError(f"beta must have shape (B, D') = ({kappa.shape[0]}, {self.D_beta}), got {got}")
         points = kappa.permute(0, 2, 3, 1) if is_map else kappa  # (B, H', W', 3) or (B, N, 3)
         beta_b = beta.view((beta.shape[0],) + (1,) * (points.dim() - 2) + (self.D_beta,))
-        rgb = torch.sigmoid(self.mlp(torch.cat([points, beta_b.expand(points.shape[:-1] + (-1,))], -1)))
+        if support is not None:
+            if not is_map:
+                raise ValueError("support applies to kappa maps (B, 3, H', W') only")
+            _check_support(support, kappa)
+        inputs = torch.cat([points, beta_b.expand(points.shape[:-1] + (-1,))], -1)
+        rgb = _per_pixel(lambda h: torch.sigmoid(self.mlp(h)), inputs, support)
         return rgb.permute(0, 3, 1, 2) if is_map else rgb
 
 

@@ -136,7 +136,7 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
         basis_star: (K, 3, D+1) the teacher basis at the keypoints, layout of ``out.basis``.
         weights: LossWeights; extractor: feature extractor of the appearance losses.
         allowed: (B, B) bool, which images the min-k loss may compare.
-        generator: source of the mask loss's sphere samples.
+        generator: source of the mask loss's sphere samples and the min-k loss's pixel samples.
     """
     images, masks, K, cam = batch["image"], batch["mask"], out.K, out.camera_model
     B = images.shape[0]
@@ -151,14 +151,16 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
                           else reprojection_loss(out.X, out.R, masks, K, weights.eps_repro)).loss
     if w["percep"]:
         terms["percep"] = min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
-                                                weights.k, weights.eps_percep, allowed)
+                                                weights.k, weights.eps_percep, allowed, n_pixels=weights.percep_pixels,
+                                                generator=generator)
     if w["emb_align"]:
         terms["emb_align"] = emb_align_loss(out.kappa, out.R, masks)
     if w["mask"]:
         kappa_s = sample_sphere(weights.mask_samples, generator).to(images.device)
         terms["mask"] = mask_loss(model.B(kappa_s), out.alpha, out.R, out.t, masks, K, cam, weights.mask_radius)
     if w["tex"]:
-        terms["tex"] = texture_loss(model.C, out.kappa, out.beta, images, masks, extractor, weights.w_tex_photo,
+        texture_net = lambda kappa, beta: model.C(kappa, beta, support=out.mask)  # texture_loss reads the mask only
+        terms["tex"] = texture_loss(texture_net, out.kappa, out.beta, images, masks, extractor, weights.w_tex_photo,
                                     weights.w_tex_percep, weights.eps_photo, weights.eps_percep)
     return terms
 

@@ -5,6 +5,7 @@ The tiny setting used throughout: a 4 x 4 input image and 2 x 2 maps, so map pix
 """
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -396,3 +397,18 @@ def test_min_k_mean_matches_a_brute_force_loop():
             allowed = sorted(float(d[i, j, n]) for j in range(4) if valid[i, j])
             expected = sum(allowed[:2]) / len(allowed[:2]) if allowed else 0.0
             assert abs(float(got[i, n]) - expected) < 1e-6
+
+
+@pytest.mark.parametrize("camera_model", ["orthographic", "perspective"])
+def test_min_k_perceptual_loss_pixel_sampling_is_unbiased_and_seeded(camera_model):
+    args, images = plane_scene(camera_model, angles=[0.0, 0.7, -0.5, 1.9], tilts=[0.0, 0.4, -0.3, 0.2])
+    wrong = {**args, "R": args["R"] @ Rz(math.radians(10)), "features": PhotometricFeatures()(images), "k": 2}
+    exact = min_k_perceptual_loss(**wrong).item()
+    draws = [min_k_perceptual_loss(n_pixels=16, generator=torch.Generator().manual_seed(s), **wrong).item()
+             for s in range(200)]
+    assert exact > 0
+    assert abs(np.mean(draws) - exact) < 4 * np.std(draws) / math.sqrt(len(draws)) + 1e-6, (np.mean(draws), exact)
+    again = min_k_perceptual_loss(n_pixels=16, generator=torch.Generator().manual_seed(0), **wrong).item()
+    assert again == draws[0]
+    with pytest.raises(ValueError, match="n_pixels"):
+        min_k_perceptual_loss(n_pixels=0, **wrong)

@@ -8,7 +8,7 @@ import torch
 from data_synth import get_category, make_dataset
 from minic3dm.geometry import pixel_rays, project
 from minic3dm.losses import map_pixel_centres
-from minic3dm.model import C3DM, C3DMConfig, CameraSpec, solve_translation, upsample_maps
+from minic3dm.model import C3DM, C3DMConfig, CameraSpec, basis_support, solve_translation, upsample_maps
 from minic3dm.nets import deform
 
 TINY = dict(widths=(8, 16, 16, 16), fused_channels=8, head_hidden=16, mlp_hidden=16, D_beta=4)
@@ -96,6 +96,12 @@ def test_forward_shapes_and_invariants(sphere_scene, camera_model):
         assert torch.isfinite(value.float()).all(), name
     assert torch.allclose(out.kappa.norm(dim=1), torch.ones(B, 16, 16), atol=1e-5)
     assert torch.allclose(out.X, deform(out.basis, out.alpha))
+    support = basis_support(sphere_scene["masks"], (16, 16))  # B(kappa) is evaluated there only
+    assert support[out.mask].all() and support.float().mean() < 1
+    full = model.B(out.kappa)
+    assert torch.allclose(out.basis.permute(0, 3, 4, 1, 2)[support[:, 0]], full.permute(0, 3, 4, 1, 2)[support[:, 0]],
+                          atol=1e-6)
+    assert (out.basis.permute(0, 3, 4, 1, 2)[~support[:, 0]] == 0).all()
     assert torch.allclose(out.points, torch.einsum("bij,bjhw->bihw", out.R, out.X) + out.t[:, :, None, None],
                           atol=1e-6)
     assert (out.depth[~out.mask] == 0).all()

@@ -35,7 +35,7 @@ def run(nets, images, masks):
 
 def test_output_shapes_and_finite(nets):
     out = run(nets, *make_batch())
-    expected = dict(fused=(3, 64, 32, 32), pooled=(3, 128), kappa=(3, 3, 32, 32), alpha=(3, 10), beta=(3, 16),
+    expected = dict(fused=(3, 32, 32, 32), pooled=(3, 128), kappa=(3, 3, 32, 32), alpha=(3, 10), beta=(3, 16),
                     R=(3, 3, 3), basis=(3, 3, 11, 32, 32), rgb=(3, 3, 32, 32))
     for name, shape in expected.items():
         assert tuple(out[name].shape) == shape, name
@@ -93,6 +93,22 @@ def test_basis_map_and_points_agree_and_deform_is_eq1(nets):
     by_hand = basis_map[:, :, 0] + (basis_map[:, :, 1:] * alpha[:, None, :, None, None]).sum(2)
     assert torch.allclose(X, by_hand, atol=1e-6)
     assert torch.allclose(deform(basis_pts, alpha), X.permute(0, 2, 3, 1).reshape(2, 20, 3), atol=1e-6)
+
+
+def test_support_evaluates_the_mlps_only_there_with_the_same_values(nets):
+    B, C = nets["B"], TextureMLP(D_beta=4)
+    g = torch.Generator().manual_seed(2)
+    kappa = torch.nn.functional.normalize(torch.randn(2, 3, 4, 5, generator=g), dim=1).requires_grad_()
+    beta = torch.randn(2, 4, generator=g)
+    support = torch.rand(2, 1, 4, 5, generator=g) > 0.5
+    for full, part in ((B(kappa), B(kappa, support)), (C(kappa, beta), C(kappa, beta, support=support))):
+        keep = support[:, None].expand_as(full) if full.dim() == 5 else support.expand_as(full)
+        assert torch.allclose(part[keep], full[keep], atol=1e-6)
+        assert (part[~keep] == 0).all()
+    B(kappa, support).sum().backward()
+    assert (kappa.grad[~support.expand_as(kappa)] == 0).all() and kappa.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="support"):
+        B(kappa, support[:, :, :2])
 
 
 def test_texture_mlp_on_points():

@@ -23,7 +23,7 @@ def tiny_config(data, D, **overrides):
     model = C3DMConfig(D=D, image_size=32, camera_model=sample["camera"],
                        intrinsics=tuple(map(tuple, sample["intrinsics"].tolist())), **TINY)
     settings = dict(batch_size=4, max_steps=4, lr=1e-3, lr_schedule="constant", seed=0, model=model, progress=False,
-                    weights=LossWeights(mask_samples=100))
+                    weights=LossWeights(mask_samples=100, percep_pixels=None))
     return TrainConfig(**{**settings, **overrides})
 
 

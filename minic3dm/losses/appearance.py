@@ -29,7 +29,8 @@ def _check_features(features, B: int) -> None:
 def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                           masks: torch.Tensor, features: list, K: torch.Tensor, camera_model: str,
                           k: int = 6, eps: float = 0.1, allowed: torch.Tensor | None = None,
-                          min_depth: float = 1e-3) -> torch.Tensor:
+                          min_depth: float = 1e-3, n_pixels: int | None = None,
+                          generator: torch.Generator | None = None) -> torch.Tensor:
     """Eqs. (6-7): cross-image perceptual consistency, keeping the k best images per pixel.
 
     For each reference image i and other image j, each mask pixel y of i is warped into j,
@@ -40,6 +41,11 @@ def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch
     references that have at least one allowed j. Every image serves as a reference (App. A
     uses only the first of the batch). Under perspective, depths below ``min_depth`` are
     clamped so the division stays finite; such warps land far off and lose the selection.
+
+    With ``n_pixels`` set, the mean over each reference's mask is estimated from that many
+    mask pixels drawn uniformly (with replacement, from ``generator``) instead of all of
+    them: an unbiased estimate of the same loss at a fraction of the cost (each pixel is
+    warped into every other image of the batch).
 
     Args:
         basis_map: (B, 3, D+1, H', W') basis map of each image.
@@ -52,6 +58,8 @@ def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch
         eps: pseudo-Huber threshold on feature differences.
         allowed: optional (B, B) bool, ``allowed[i, j]`` True when j may be compared with the
             reference i (e.g. False for the same instance); the diagonal is always excluded.
+        n_pixels: mask pixels sampled per reference (None: every mask pixel, exactly).
+        generator: the source of those samples.
 
     Returns:
         () scalar.
@@ -79,15 +87,23 @@ def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch
         raise ValueError("allowed: no reference image has another image it may be compared with "
                          "(a batch needs at least two comparable images)")
 
-    N, image_size = Hp * Wp, tuple(masks.shape[-2:])
-    basis = basis_map.permute(0, 3, 4, 1, 2).reshape(B, N, 3, D1)  # (B_i, N, 3, D+1)
+    if n_pixels is not None and not (isinstance(n_pixels, int) and n_pixels >= 1):
+        raise ValueError(f"n_pixels must be None or an int >= 1, got {n_pixels!r}")
+    image_size = tuple(masks.shape[-2:])
+    basis = basis_map.permute(0, 3, 4, 1, 2).reshape(B, Hp * Wp, 3, D1)  # (B_i, H'W', 3, D+1)
+    y_ref = map_pixel_centres((Hp, Wp), image_size, basis_map.dtype, basis_map.device).expand(B, -1, -1)
+    if n_pixels is not None:  # the N reference pixels: a uniform sample of each mask
+        pick = torch.multinomial(w.detach().cpu(), n_pixels, replacement=True, generator=generator).to(w.device)
+        basis = basis.gather(1, pick[..., None, None].expand(-1, -1, 3, D1))
+        y_ref = y_ref.gather(1, pick[..., None].expand(-1, -1, 2))
+        w = w.gather(1, pick)
+    N = basis.shape[1]
     alpha1 = torch.cat([alpha.new_ones(B, 1), alpha], dim=1)  # (B_j, D+1)
     X = torch.einsum("incd,jd->jinc", basis, alpha1).reshape(B, B * N, 3)  # landmark of i, shape of j
     X_cam = X @ R.transpose(1, 2) + t[:, None]  # (B_j, B_i N, 3), pose of j
     if camera_model == "perspective":
         X_cam = torch.cat([X_cam[..., :2], X_cam[..., 2:].clamp(min=min_depth)], dim=-1)
     y_warp = geometry.project(X_cam, K, camera_model)  # (B_j, B_i N, 2)
-    y_ref = map_pixel_centres((Hp, Wp), image_size, basis_map.dtype, basis_map.device).expand(B, -1, -1)
 
     d = 0
     for f in features:

@@ -42,6 +42,9 @@ class LossWeights:
         eps_percep: threshold on feature differences, Eq. (12) and L_tex. Ours: 0.1.
         eps_photo: threshold on RGB differences in [0, 1], Eq. (11). Ours: 0.1.
         k: images kept per pixel by the min-k loss, Eq. (7). App. A: 6 (batch of 10).
+        percep_pixels: mask pixels sampled per reference image for the min-k loss
+            (``min_k_perceptual_loss``'s ``n_pixels``; None: all). Ours: 256, an unbiased
+            estimate of the paper's mean over the mask at a fraction of the cost.
         mask_radius: relaxation band of the mask loss, pixels (``relaxed_mask``). Ours: 2.
         mask_samples: sphere samples of Eq. (9). Paper: 1000.
     """
@@ -61,6 +64,7 @@ class LossWeights:
     eps_percep: float = 0.1
     eps_photo: float = 0.1
     k: int = 6
+    percep_pixels: int | None = 256
     mask_radius: int = 2
     mask_samples: int = 1000
 
@@ -75,6 +79,8 @@ class LossWeights:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if not (isinstance(self.k, int) and self.k >= 1):
             raise ValueError(f"k must be an int >= 1, got {self.k!r}")
+        if self.percep_pixels is not None and not (isinstance(self.percep_pixels, int) and self.percep_pixels >= 1):
+            raise ValueError(f"percep_pixels must be None or an int >= 1, got {self.percep_pixels!r}")
 
     def term_weights(self, camera_model: str) -> dict[str, float]:
         """The weight of each term of Eq. (19) for this camera, keyed by ``TERMS``."""
