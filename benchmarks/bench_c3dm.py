@@ -55,6 +55,7 @@ from data_synth.raster import rasterize  # noqa: E402
 from minic3dm.evaluate import canonical_map_error, d_depth, fit_kappa_alignment  # noqa: E402
 from minic3dm.geometry import procrustes, rotation_angle, unproject_orthographic  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
+from minic3dm.demo import TEACHER_BASIS  # noqa: E402  (the teacher D per category)
 from minic3dm.model import upsample_maps  # noqa: E402
 from minic3dm.nrsfm.c3dpo import fit_c3dpo  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
@@ -67,12 +68,6 @@ TEST_SEED = 7
 # doubled the canonical-map error, so 1 and 1). The car pick was made with the D = 5 teacher
 # (see TEACHER_BASIS) and not re-checked with D = 3.
 CATEGORY_WEIGHTS = {"car": {"w_R": 10.0, "w_emb_align": 10.0}, "face": {"w_mask": 1.0}}
-# The teacher's basis size D. Car: 3, not the world's 5 deformation modes: with D = 5 the
-# C3DPO fit absorbs part of the viewpoint into the shape codes (rotation error of R* after the
-# best frame alignment 26.7 deg mean, 21.3 median, 35-43 deg on side views; 2000 images,
-# seed 0), with D = 3 it is 2.4 deg (median 1.5; D = 2: 2.7). Face: the category's n_alpha (7;
-# D = 6 measured 1.7 deg).
-TEACHER_BASIS = {"car": 3, "face": None}
 ABLATIONS = {
     "no repro": ("weights", {"w_repro": 0.0}),
     "no percep": ("weights", {"w_percep": 0.0}),
@@ -249,7 +244,7 @@ def main():
     torch.set_num_threads(args.threads)
 
     category = get_category(args.category)
-    n_basis = args.n_basis or TEACHER_BASIS[args.category] or category.n_alpha
+    n_basis = args.n_basis or TEACHER_BASIS.get(args.category) or category.n_alpha
     test = make_dataset(category, args.n_test, seed=TEST_SEED, image_size=args.image_size, progress=False)
     rows = []
     variants = ["full"] + ([v for v in ABLATIONS if v != "no mask" or CATEGORY_WEIGHTS[args.category].get("w_mask")]

@@ -54,6 +54,7 @@ from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.evaluate import (ICPSettings, align_for_pcl, c3dm_clouds, c3dm_predictions,  # noqa: E402
                                canonical_map_error, chamfer, d_depth, fit_kappa_alignment, fscore_curve, gt_cloud,
                                keypoint_clouds, mean_shape_depth, rigid_teacher, teacher_frame, template_points)
+from minic3dm.demo import TEACHER_BASIS  # noqa: E402
 from minic3dm.geometry import unproject_orthographic  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo  # noqa: E402
@@ -72,7 +73,7 @@ class Settings:
     """Sizes of the run; ``QUICK`` is the smoke-test version."""
 
     categories: tuple = ("car", "face", "bird")
-    n_train: int = 1000
+    n_train: int = 2000  # C3DPO on car needs ~2000 frames (notebook 3)
     n_test: int = 20
     image_size: int = 64
     minutes: float = 1.75
@@ -81,11 +82,11 @@ class Settings:
     fresh_every: int = 40
     teacher_steps: int | None = None  # None: the C3DPOConfig defaults
     teacher_refine_steps: int | None = None
-    predict_refine_steps: int = 300
+    predict_refine_steps: int = 100  # as bench_c3dm: ~1 deg of R* for a fifth of the time
     points: int = 1000
     n_align: int = 100
     fig2_category: str = "car"
-    fig2_extra_D: tuple = (2, 10)
+    fig2_extra_D: tuple = (1, 10)
     n_init: int = 48
     icp: ICPSettings = dataclasses.field(default_factory=ICPSettings)
 
@@ -179,12 +180,17 @@ class Context:
                              relative=True).mean())
 
 
+def teacher_basis(category) -> int:
+    """The teacher's D: ``minic3dm.demo.TEACHER_BASIS`` where set (car: 3), else the category's."""
+    return TEACHER_BASIS.get(category.name) or category.n_alpha
+
+
 def prepare(name: str, s: Settings) -> Context:
     category = get_category(name)
     train = make_dataset(category, s.n_train, seed=TRAIN_SEED, image_size=s.image_size, progress=False)
     test = make_dataset(category, s.n_test, seed=TEST_SEED, image_size=s.image_size, progress=False)
     start = time.monotonic()
-    teacher = fit_teacher(train, category.n_alpha, s)
+    teacher = fit_teacher(train, teacher_basis(category), s)
     teacher_minutes = (time.monotonic() - start) / 60
     V, R, t, faces = arrays(test, "mesh_vertices"), arrays(test, "R"), arrays(test, "t"), test.mesh_faces
     gt_iso = [gt_cloud(V[i], faces, s.points, seed=i) for i in range(len(test))]
@@ -328,7 +334,7 @@ def run_category(name: str, s: Settings, scorer: Scorer, bar) -> dict:
     res["table2"] = {**evaluate_baselines(ctx, full, s, scorer), "rigid C3DM (D = 0)": rigid, "C3DM": full}
     res["all_runs"] = list(res["runs"].values()) + [rigid]
     if name == s.fig2_category:
-        res["fig2"] = {0: rigid, ctx.category.n_alpha: full}
+        res["fig2"] = {0: rigid, teacher_basis(ctx.category): full}
         for D in s.fig2_extra_D:
             bar.set_description(f"{name}: D = {D}")
             model, minutes = train_run(ctx, fit_teacher(ctx.train, D, s), variant_weights(name, "full"), s)
