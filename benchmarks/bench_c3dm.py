@@ -22,7 +22,7 @@ Setting (per category, per seed):
      ("template @ GT R"). The predicted pose lives in the teacher's frame; the template is
      moved there by the similarity (reflection allowed) that best maps the template's
      keypoints onto the teacher's mean shape B*_0. Mask pixels the template misses take the
-     depth of the nearest pixel it covers.
+     depth of the nearest pixel it covers (``minic3dm.evaluate.baselines``).
    - canonical-map error (``canonical_map_error``, degrees), the orthogonal alignment fitted
      on 200 training images (``fit_kappa_alignment``) and applied to the held-out ones.
    - rotation error (degrees) after the same teacher-to-object frame alignment, and the
@@ -46,17 +46,15 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 
 from data_synth import get_category, make_dataset  # noqa: E402
-from data_synth.raster import rasterize  # noqa: E402
-from minic3dm.evaluate import canonical_map_error, d_depth, fit_kappa_alignment  # noqa: E402
-from minic3dm.geometry import procrustes, rotation_angle, unproject_orthographic  # noqa: E402
+from minic3dm.evaluate import (c3dm_predictions, canonical_map_error, d_depth, fit_kappa_alignment,  # noqa: E402
+                               mean_shape_depth, teacher_frame)
+from minic3dm.geometry import rotation_angle, unproject_orthographic  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.demo import TEACHER_BASIS  # noqa: E402  (the teacher D per category)
-from minic3dm.model import upsample_maps  # noqa: E402
 from minic3dm.nrsfm.c3dpo import fit_c3dpo  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
@@ -93,76 +91,38 @@ def fit_teacher(data, n_basis: int, seed: int):
     return fit_c3dpo(kp, vis, K[0], n_basis=n_basis, seed=seed, progress=False)
 
 
-def teacher_frame(category, teacher):
-    """Similarity (s, M, c) with ``teacher mean shape ~ s M (template keypoints) + c``, M orthogonal."""
-    template_kp = category.keypoints_on(category.template_mesh()[0])  # (K, 3)
-    M, c, s = procrustes(template_kp[None].double(), teacher.basis[0][None].double().cpu(), allow_scale=True,
-                         allow_reflection=True)
-    return float(s[0]), M[0].float(), c[0].float()
-
-
-def template_depth(category, R, t, K, camera, size, frame=None):
-    """(B, 1, H, W) depth of the template (alpha = 0) posed by R, t (in the teacher frame if
-    ``frame`` is given), mask pixels it misses filled later by ``fill_missing``."""
-    V, faces = category.template_mesh()
-    if frame is not None:
-        s, M, c = frame
-        V = s * V @ M.T + c
-    X = V[None] @ R.transpose(1, 2) + t[:, None]
-    return rasterize(X, faces, K, camera, size).depth[:, None]
-
-
-def fill_missing(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mask pixels with no template depth take the depth of the nearest covered pixel."""
-    out = depth.clone()
-    for b in range(len(depth)):
-        covered = (depth[b, 0] > 0).numpy()
-        if not covered.any():
-            out[b, 0] = 1.0  # nothing rendered: a constant, which d_depth scores as the mean
-            continue
-        _, (i, j) = ndimage.distance_transform_edt(~covered, return_indices=True)
-        out[b, 0] = torch.from_numpy(depth[b, 0].numpy()[i, j])
-    return out * mask
-
-
 @torch.no_grad()
-def predict(model, data, batch: int = 50):
-    """The model's outputs on ``data`` at the input resolution (H x W)."""
-    outs = {"depth": [], "kappa": [], "R": [], "t": [], "tex": []}
+def texture_error(model, data, batch: int = 50) -> torch.Tensor:
+    """(N,) mean absolute RGB error of C(kappa; beta) on each image's mask, at map resolution (App. B)."""
+    errors = []
     for start in range(0, len(data), batch):
         index = np.arange(start, min(start + batch, len(data)))
         images, masks = stack(data, "image")[index], stack(data, "mask")[index]
         out = model.reconstruct(images, masks)
-        full = upsample_maps(out, tuple(images.shape[-2:]))
-        outs["depth"].append(full["depth"])
-        outs["kappa"].append(full["kappa"])
-        outs["R"].append(out.R)
-        outs["t"].append(out.t)
         rendered = model.C(out.kappa, out.beta)  # (B, 3, H', W')
         target = F.interpolate(images, size=rendered.shape[-2:], mode="area")
         m = out.mask.float()
-        outs["tex"].append(((rendered - target).abs().mean(1, keepdim=True) * m).sum((1, 2, 3)) / m.sum((1, 2, 3)))
-    return {k: torch.cat(v) for k, v in outs.items()}
+        errors.append(((rendered - target).abs().mean(1, keepdim=True) * m).sum((1, 2, 3)) / m.sum((1, 2, 3)))
+    return torch.cat(errors)
 
 
 def evaluate(model, category, teacher, train, test) -> dict:
     flip = test.camera == "orthographic"
-    pred_train = predict(model, train.subset(np.arange(min(200, len(train)))))
-    Q = fit_kappa_alignment(pred_train["kappa"], stack(train, "kappa")[:200], stack(train, "mask")[:200])
-    pred = predict(model, test)
+    n_align = min(200, len(train))
+    pred_train = c3dm_predictions(model, stack(train, "image")[:n_align], stack(train, "mask")[:n_align])
+    Q = fit_kappa_alignment(pred_train["kappa"], stack(train, "kappa")[:n_align], stack(train, "mask")[:n_align])
+    pred = c3dm_predictions(model, stack(test, "image"), stack(test, "mask"))
     gt_depth, mask, K = stack(test, "depth"), stack(test, "mask"), stack(test, "intrinsics")
     frame = teacher_frame(category, teacher)
-    size = gt_depth.shape[-1]
-    tmpl_pred = fill_missing(template_depth(category, pred["R"], pred["t"], K, test.camera, size, frame), mask)
-    tmpl_gt = fill_missing(template_depth(category, stack(test, "R"), stack(test, "t"), K, test.camera, size), mask)
-    s, M, _ = frame
-    Z = torch.diag(torch.tensor([1.0, 1.0, float(torch.linalg.det(M).sign())]))  # orthographic mirror
-    rot_err = torch.rad2deg(rotation_angle(pred["R"] @ M, Z @ stack(test, "R"))).mean()
+    tmpl_pred = mean_shape_depth(category, pred["R"], pred["t"], K, test.camera, mask, frame)
+    tmpl_gt = mean_shape_depth(category, stack(test, "R"), stack(test, "t"), K, test.camera, mask)
+    Z = torch.diag(torch.tensor([1.0, 1.0, float(torch.linalg.det(frame.M).sign())]))  # orthographic mirror
+    rot_err = torch.rad2deg(rotation_angle(pred["R"] @ frame.M, Z @ stack(test, "R"))).mean()
     depth_error = lambda d: float(d_depth(d, gt_depth, mask, flip=flip, relative=True).mean())
     return {"d_depth": depth_error(pred["depth"]), "tmpl pred R": depth_error(tmpl_pred),
             "tmpl GT R": depth_error(tmpl_gt),
             "kappa err": canonical_map_error(pred["kappa"], stack(test, "kappa"), mask, alignment=Q),
-            "rot err": float(rot_err), "tex err": float(pred["tex"].mean())}
+            "rot err": float(rot_err), "tex err": float(texture_error(model, test).mean())}
 
 
 def run(args, category, train, test, teacher, seed: int, variant: str) -> dict:
