@@ -3,7 +3,7 @@
 Setting (per category, per seed):
 1. Data: ``data_synth.make_dataset(category, n_train, seed=1000 + seed)`` for training and a
    fixed held-out set ``make_dataset(category, n_test, seed=7)`` of other instances, 64 x 64.
-2. Teacher: ``fit_c3dpo`` on the training keypoints only (orthographic: image-plane units from
+2. Teacher: ``minic3dm.teacher.fit_teacher`` (C3DPO) on the training keypoints only (orthographic: image-plane units from
    ``unproject_orthographic``; perspective: pixels and K), ``n_basis`` = ``--n-basis``
    (default ``TEACHER_BASIS``).
 3. C3DM: ``train_c3dm`` for ``--minutes`` of wall-clock training (rendering, teacher fit and
@@ -52,10 +52,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without
 from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.evaluate import (c3dm_predictions, canonical_map_error, d_depth, fit_kappa_alignment,  # noqa: E402
                                mean_shape_depth, teacher_frame)
-from minic3dm.geometry import rotation_angle, unproject_orthographic  # noqa: E402
+from minic3dm.geometry import rotation_angle  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.demo import TEACHER_BASIS  # noqa: E402  (the teacher D per category)
-from minic3dm.nrsfm.c3dpo import fit_c3dpo  # noqa: E402
+from minic3dm.teacher import fit_teacher  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
 
@@ -80,15 +80,6 @@ TARGETS = {"no repro": "d_depth", "no percep": "kappa err", "no emb-align": "kap
 
 def stack(data, key: str) -> torch.Tensor:
     return torch.from_numpy(data.arrays[key])
-
-
-def fit_teacher(data, n_basis: int, seed: int):
-    """C3DPO on the training keypoints, in the units ``minic3dm.train.teacher_predict`` uses."""
-    kp, vis, K = stack(data, "keypoints"), stack(data, "keypoint_visibility"), stack(data, "intrinsics")
-    if data.camera == "orthographic":
-        return fit_c3dpo(unproject_orthographic(kp, K), vis, "orthographic", n_basis=n_basis, seed=seed,
-                         progress=False)
-    return fit_c3dpo(kp, vis, K[0], n_basis=n_basis, seed=seed, progress=False)
 
 
 @torch.no_grad()
@@ -213,7 +204,7 @@ def main():
     for seed in sorted(set(args.seeds) | (set(ablation_seeds) if args.ablations else set())):
         train = make_dataset(category, args.n_train, seed=1000 + seed, image_size=args.image_size, progress=False)
         start = time.monotonic()
-        teacher = fit_teacher(train, n_basis, seed)
+        teacher = fit_teacher(train, n_basis, seed)  # minic3dm.teacher
         # predict() refines each fresh pool's lifting for n_refine_steps: fewer steps for the
         # pools. 100 instead of 1500: face R* error 1.7 deg either way, car (D = 5) 29.2 vs
         # 28.1 deg, at 1.0 s instead of 5.5 s per 200 car samples (300 fresh samples, seed 1e9+5).

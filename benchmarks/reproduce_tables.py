@@ -8,7 +8,7 @@ Fixed seeds, CPU, progress bars. Per category (car: perspective; face, bird: ort
 1. Data: ``make_dataset(category, n_train, seed=1000)`` (teacher fit, kappa bank, kappa
    alignment) and a held-out set ``make_dataset(category, n_test, seed=7)`` of other instances.
    C3DM itself trains on fresh pools (``synthetic_source``), as ``bench_c3dm.py`` does.
-2. Teacher: ``fit_c3dpo`` on the training keypoints, D = the category's number of modes.
+2. Teacher: ``minic3dm.teacher.fit_teacher`` (C3DPO) on the training keypoints, D = ``minic3dm.demo.TEACHER_BASIS`` (car: 3), else the category's number of modes.
 3. C3DM runs, each for ``--minutes`` of wall-clock training (``--steps`` for a fixed count):
    Table 1's variants (full and one loss off at a time) and a rigid C3DM (D = 0) trained under
    ``rigid_teacher``; for Figure 2 (``--fig2-category``) also C3DM with teachers of other D.
@@ -55,10 +55,10 @@ from minic3dm.evaluate import (ICPSettings, align_for_pcl, c3dm_clouds, c3dm_pre
                                canonical_map_error, chamfer, d_depth, fit_kappa_alignment, fscore_curve, gt_cloud,
                                keypoint_clouds, mean_shape_depth, rigid_teacher, teacher_frame, template_points)
 from minic3dm.demo import TEACHER_BASIS  # noqa: E402
-from minic3dm.geometry import unproject_orthographic  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
-from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo  # noqa: E402
+from minic3dm.nrsfm.c3dpo import C3DPOConfig  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
+from minic3dm.teacher import fit_teacher as fit_c3dpo_teacher, lift  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
 
 TRAIN_SEED, TEST_SEED, RUN_SEED = 1000, 7, 0
@@ -118,18 +118,9 @@ def arrays(data, key: str) -> torch.Tensor:
     return torch.from_numpy(data.arrays[key])
 
 
-def teacher_inputs(data):
-    """Keypoints in the teacher's units (``minic3dm.sampling.teacher_predict``'s convention)."""
-    kp, vis, K = arrays(data, "keypoints"), arrays(data, "keypoint_visibility"), arrays(data, "intrinsics")
-    return (unproject_orthographic(kp, K), vis, {}) if data.camera == "orthographic" else (kp, vis, {"intrinsics": K})
-
-
 def fit_teacher(data, n_basis: int, s: Settings):
-    kp, vis, extra = teacher_inputs(data)
     overrides = {k: v for k, v in (("n_steps", s.teacher_steps), ("n_refine_steps", s.teacher_refine_steps)) if v}
-    config = dataclasses.replace(C3DPOConfig(), n_basis=n_basis, seed=RUN_SEED, **overrides)
-    camera = "orthographic" if data.camera == "orthographic" else extra["intrinsics"][0]
-    teacher = fit_c3dpo(kp, vis, camera, config=config, progress=False)
+    teacher = fit_c3dpo_teacher(data, n_basis, RUN_SEED, dataclasses.replace(C3DPOConfig(), **overrides))
     # Fresh pools are lifted with fewer refinement steps than the fit (bench_c3dm.py measured the cost).
     return dataclasses.replace(teacher, config=dataclasses.replace(teacher.config,
                                                                    n_refine_steps=s.predict_refine_steps))
@@ -232,8 +223,7 @@ def evaluate_baselines(ctx: Context, full: dict, s: Settings, scorer: Scorer) ->
     K, mask, camera = arrays(test, "intrinsics"), arrays(test, "mask"), test.camera
     resampled = [gt_cloud(V[i], faces, s.points, seed=10_000 + i) for i in range(len(test))]
     template = [template_points(cat, s.points, seed=20_000 + i).numpy() for i in range(len(test))]  # not the GT seeds
-    kp, vis, extra = teacher_inputs(test)
-    lifted = ctx.teacher.predict(kp, vis, **extra)
+    lifted = lift(ctx.teacher, test)
     sparse = {"teacher mean shape (K keypoints)": keypoint_clouds(lifted, mean_only=True),
               "C3DPO keypoints only (K)": keypoint_clouds(lifted)}
     frame = teacher_frame(cat, ctx.teacher)

@@ -6,7 +6,7 @@ What it does (each step shows a progress bar):
    ``car``) and a held-out set of ``--n-test`` images of other instances; or loads your own
    folder with ``--data PATH`` (layout: ``minic3dm.userdata``) and holds out 20% of its
    instances.
-2. Teacher. Fits C3DPO (``minic3dm.nrsfm.fit_c3dpo``) on the training keypoints (Sec. 3.2).
+2. Teacher. Fits C3DPO (``minic3dm.teacher.fit_teacher``) on the training keypoints (Sec. 3.2).
 3. C3DM. Trains ``minic3dm.train.train_c3dm`` with the ``TrainConfig`` defaults for
    ``--minutes`` of wall-clock time (or ``--steps`` steps).
 4. Evaluation on the held-out images, against the renderer's ground truth (user data: only
@@ -45,9 +45,9 @@ from minic3dm import viz
 from minic3dm.evaluate import (c3dm_clouds, c3dm_predictions, canonical_map_error, d_depth, d_pcl,
                                fit_kappa_alignment, gt_cloud, keypoint_clouds, mean_shape_depth, teacher_frame,
                                template_points)
-from minic3dm.geometry import unproject_orthographic
 from minic3dm.io import save_figure, write_ply, write_text
-from minic3dm.nrsfm import C3DPOConfig, fit_c3dpo
+from minic3dm.nrsfm import C3DPOConfig
+from minic3dm.teacher import fit_teacher, lift
 from minic3dm.train import TrainConfig, train_c3dm
 from minic3dm.userdata import UserDataError, load_user_dataset
 
@@ -154,23 +154,10 @@ def stack(samples, key: str) -> torch.Tensor:
     return torch.stack([s[key] for s in samples])
 
 
-def teacher_inputs(samples):
-    """(keypoints, visibility, extra) in the teacher's units: orthographic teachers take
-    image-plane coordinates in canonical units (``unproject_orthographic``), perspective ones
-    pixels with ``extra = {"intrinsics": K}`` (N, 3, 3)."""
-    kp, vis, K = stack(samples, "keypoints"), stack(samples, "keypoint_visibility"), stack(samples, "intrinsics")
-    if samples[0]["camera"] == "orthographic":
-        return unproject_orthographic(kp, K), vis, {}
-    return kp, vis, {"intrinsics": K}
-
-
-def fit_teacher(train, n_basis: int | None, seed: int, steps: int | None):
-    """C3DPO on the training keypoints (``teacher_inputs``), D = ``n_basis``."""
-    kp, vis, extra = teacher_inputs(train)
-    options = dict(n_basis=n_basis, seed=seed, progress=True)
-    if steps is not None:
-        options["config"] = C3DPOConfig(n_steps=steps, n_refine_steps=steps)
-    return fit_c3dpo(kp, vis, extra.get("intrinsics", "orthographic"), **options)
+def fit_demo_teacher(train, n_basis: int | None, seed: int, steps: int | None):
+    """C3DPO on the training keypoints (``minic3dm.teacher.fit_teacher``), D = ``n_basis``."""
+    config = C3DPOConfig(n_steps=steps, n_refine_steps=steps) if steps is not None else None
+    return fit_teacher(train, n_basis, seed, config, progress=True)
 
 
 def predict(model, samples) -> dict:
@@ -217,10 +204,9 @@ def evaluate(model, teacher, category, train, test, pred, Q) -> list[dict]:
             category, pred["R"], pred["t"], K, camera, mask, frame=teacher_frame(category, teacher)))}
     if "mesh_vertices" in test[0]:
         shown = test[:PCL_IMAGES]
-        kp, vis, extra = teacher_inputs(shown)
         clouds = {"C3DM": c3dm_clouds(model, stack(shown, "image"), stack(shown, "mask"), kappa_bank(model, train, 0),
                                       intrinsics=stack(shown, "intrinsics")),
-                  "C3DPO keypoints": keypoint_clouds(teacher.predict(kp, vis, **extra))}
+                  "C3DPO keypoints": keypoint_clouds(lift(teacher, shown))}
         if category is not None:
             clouds["template"] = [template_points(category, FULL_SHAPE_POINTS, seed=TEMPLATE_SEED + n)
                                   for n in range(len(shown))]
@@ -317,7 +303,7 @@ def main(argv=None) -> dict:
         train, test = synthetic_data(category, args.n_train, args.n_test, args.image_size, args.seed)
         n_basis = args.n_basis or TEACHER_BASIS.get(args.category) or category.n_alpha
     print(f"data: {len(train)} training and {len(test)} held-out images, {train[0]['camera']} camera", flush=True)
-    teacher = fit_teacher(train, n_basis, args.seed, args.teacher_steps)
+    teacher = fit_demo_teacher(train, n_basis, args.seed, args.teacher_steps)
     config = TrainConfig(max_steps=args.steps, max_minutes=None if args.steps else args.minutes, seed=args.seed,
                          device=args.device, fresh_pool=0, progress=True)
     model = train_c3dm(train, teacher, config)

@@ -33,7 +33,7 @@ from typing import Callable, Sequence
 
 import torch
 
-from minic3dm import geometry
+from minic3dm.teacher import teacher_predict
 
 FRESH_SEED_BASE = 10**9
 """Fresh pools are rendered with seeds from here up (``fresh_seed``); keep held-out sets
@@ -221,21 +221,6 @@ def collate(samples: Sequence[dict], indices: torch.Tensor, device: torch.device
 def instance_ids(samples: Sequence[dict]) -> torch.Tensor:
     """(N,) the samples' ``instance_id`` (each sample its own instance where absent)."""
     return torch.tensor([int(s["instance_id"]) if "instance_id" in s else -1 - n for n, s in enumerate(samples)])
-
-
-def teacher_predict(teacher, keypoints: torch.Tensor, visibility: torch.Tensor, K: torch.Tensor,
-                    camera_model: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """alpha* (N, D) and R* (N, 3, 3) for new keypoints (N, K, 2) in pixels, from ``teacher.predict``.
-
-    The keypoints are given in the teacher's input units: orthographic teachers are fitted on
-    image-plane coordinates in canonical units (``geometry.unproject_orthographic``),
-    perspective ones on pixels with the intrinsics K (N, 3, 3).
-    """
-    if camera_model == "orthographic":
-        result = teacher.predict(geometry.unproject_orthographic(keypoints, K), visibility)
-    else:
-        result = teacher.predict(keypoints, visibility, intrinsics=K)
-    return result.alpha.detach().float().cpu(), result.R.detach().float().cpu()
 
 
 def synthetic_source(category, image_size: int = 64, **options) -> Callable[[int, int], Sequence[dict]]:

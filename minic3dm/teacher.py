@@ -1,0 +1,85 @@
+"""The NR-SFM teacher of C3DM (Sec. 3.2): C3DPO fitted on a dataset's 2D keypoints.
+
+C3DM never sees 3D: its prior loss L_pr (Eq. 4) pulls the basis, alpha and R towards the
+teacher's ``B*``, ``alpha*`` and ``R*``. This module turns sample dicts (``data_synth`` or
+``minic3dm.userdata``) into the teacher's inputs, fits it, and lifts new keypoints with it.
+
+Units. An orthographic teacher is fitted on image-plane coordinates in canonical units
+(``geometry.unproject_orthographic``: pixels with the intrinsics undone), so its shapes come
+out in the units of the renderer's objects; a perspective teacher is fitted on pixels with
+the intrinsics K and solves its translation along the rays (App. C).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from minic3dm import geometry
+from minic3dm.nrsfm import C3DPOConfig, C3DPOResult, fit_c3dpo
+
+
+def _stack(samples: Sequence[dict], key: str) -> torch.Tensor:
+    return torch.stack([torch.as_tensor(s[key]) for s in samples])
+
+
+def teacher_inputs(samples: Sequence[dict]) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """The keypoints of ``samples`` in the teacher's units.
+
+    Args:
+        samples: N sample dicts with ``keypoints`` (K, 2) pixels, ``keypoint_visibility`` (K,),
+            ``intrinsics`` (3, 3) and ``camera`` (one model for all).
+
+    Returns:
+        (keypoints (N, K, 2), visibility (N, K), extra): ``extra`` is ``{}`` for orthographic
+        samples and ``{"intrinsics": K (N, 3, 3)}`` for perspective ones, the keyword
+        ``C3DPOResult.predict`` takes.
+    """
+    if isinstance(samples, dict):
+        raise ValueError("samples must be a sequence of sample dicts (e.g. a data_synth dataset), not one dict")
+    samples = [samples[n] for n in range(len(samples))]
+    if len(samples) == 0:
+        raise ValueError("samples must hold at least one sample")
+    cameras = {s["camera"] for s in samples}
+    if len(cameras) != 1:
+        raise ValueError(f"samples must share one camera model, got {sorted(cameras)}")
+    kp, vis, K = _stack(samples, "keypoints").float(), _stack(samples, "keypoint_visibility"), _stack(samples, "intrinsics")
+    if cameras == {"orthographic"}:
+        return geometry.unproject_orthographic(kp, K.float()), vis, {}
+    return kp, vis, {"intrinsics": K.float()}
+
+
+def fit_teacher(samples: Sequence[dict], n_basis: int | None = None, seed: int = 0,
+                config: C3DPOConfig | None = None, progress: bool = False) -> C3DPOResult:
+    """C3DPO on the keypoints of ``samples`` (``fit_c3dpo``), in the units of ``teacher_inputs``.
+
+    Args:
+        samples: the training samples (their order is the order of ``teacher.alpha``, ``.R``).
+        n_basis: the basis size D (None: ``config``'s); seed: the fit's seed.
+        config: C3DPO hyper-parameters (None: ``C3DPOConfig()``).
+        progress: show tqdm bars.
+    """
+    kp, vis, extra = teacher_inputs(samples)
+    camera = extra.get("intrinsics", "orthographic")
+    return fit_c3dpo(kp, vis, camera, n_basis=n_basis, seed=seed, config=config, progress=progress)
+
+
+def lift(teacher: C3DPOResult, samples: Sequence[dict]) -> C3DPOResult:
+    """``teacher.predict`` on the keypoints of new ``samples``: their alpha*, R* and 3D keypoints."""
+    kp, vis, extra = teacher_inputs(samples)
+    return teacher.predict(kp, vis, **extra)
+
+
+def teacher_predict(teacher, keypoints: torch.Tensor, visibility: torch.Tensor, K: torch.Tensor,
+                    camera_model: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """alpha* (N, D) and R* (N, 3, 3) for new keypoints (N, K, 2) in pixels, from ``teacher.predict``.
+
+    Args:
+        teacher: a fitted teacher; keypoints: (N, K, 2) pixels; visibility: (N, K);
+        K: (N, 3, 3) intrinsics; camera_model: ``"orthographic"`` or ``"perspective"``.
+    """
+    if camera_model == "orthographic":
+        result = teacher.predict(geometry.unproject_orthographic(keypoints, K), visibility)
+    else:
+        result = teacher.predict(keypoints, visibility, intrinsics=K)
+    return result.alpha.detach().float().cpu(), result.R.detach().float().cpu()
