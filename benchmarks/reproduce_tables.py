@@ -22,9 +22,8 @@ Fixed seeds, CPU, progress bars. Per category (car: perspective; face, bird: ort
    - canonical-map error (degrees; alignment fitted on training images).
    - F-score curves (Figure 3) of the ICP-aligned clouds, thresholds in ground-truth units.
 
-Table 1's "no basis" switches off the first term of Eq. (4) only. ``LossWeights`` has no weight
-for it, so it is scaled down by ``BASIS_OFF`` (w_pr) while w_alpha and w_R are scaled up by its
-inverse: the alpha and rotation terms keep their weight, the basis term gets 1e-6 of it.
+Table 1's "no basis" switches off the first term of Eq. (4) only (``LossWeights.w_basis = 0``):
+the alpha and rotation terms of L_pr keep their weight.
 """
 from __future__ import annotations
 
@@ -62,7 +61,6 @@ from minic3dm.teacher import fit_teacher as fit_c3dpo_teacher, lift  # noqa: E40
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
 
 TRAIN_SEED, TEST_SEED, RUN_SEED = 1000, 7, 0
-BASIS_OFF = 1e-6
 VARIANTS = ("no repro", "no basis", "no percep", "no emb-align", "full")
 THRESHOLDS = np.linspace(0.02, 1.0, 50)  # F-score thresholds, ground-truth units
 F_AT = 0.2  # the F-score threshold of Table 2
@@ -106,7 +104,7 @@ def variant_weights(name: str, variant: str) -> LossWeights:
     if variant == "no repro":
         return dataclasses.replace(w, w_repro=0.0)
     if variant == "no basis":
-        return dataclasses.replace(w, w_pr=w.w_pr * BASIS_OFF, w_alpha=w.w_alpha / BASIS_OFF, w_R=w.w_R / BASIS_OFF)
+        return dataclasses.replace(w, w_basis=0.0)
     if variant == "no percep":
         return dataclasses.replace(w, w_percep=0.0)
     if variant == "no emb-align":
@@ -393,7 +391,7 @@ def main():
     see = "\n\n- setting, command and machine: see \"Run time of the paper tables\""
     sections = {
         "## Table 1 analogue: C3DM ablations (synthetic)": table1(results) + see + (
-            "\n- \"no basis\": the first term of Eq. (4) at 1e-6 of its weight (LossWeights has no switch for it)"),
+            "\n- \"no basis\": the first term of Eq. (4) switched off (LossWeights.w_basis = 0)"),
         "## Table 2 analogue: baselines vs C3DM (synthetic)": table2(results) + see + (
             "\n- the template rows share d_pcl (ICP searches the pose); sparse keypoint sets have no depth map (n/a);"
             " the resampled ground-truth surface is Chamfer's sampling floor (and the per-axis protocol's floor)"),

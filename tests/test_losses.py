@@ -155,6 +155,11 @@ def test_prior_loss_hand_value():
                       w_alpha=1.0, w_R=2.0, eps=0.1)
     expected = (ph(0.3, 0.1) + 0.0) / 2 + ph(0.4, 0.1) + 2.0 * 0.5
     assert loss.item() == pytest.approx(expected, rel=1e-9)
+    basis_map.requires_grad_(True)
+    no_basis = prior_loss(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, (4, 4),
+                          w_alpha=1.0, w_R=2.0, eps=0.1, w_basis=0.0)  # Table 1's "no basis"
+    assert no_basis.item() == pytest.approx(ph(0.4, 0.1) + 2.0 * 0.5, rel=1e-9)
+    assert not no_basis.requires_grad or torch.autograd.grad(no_basis, basis_map, allow_unused=True)[0] is None
 
 
 def test_prior_loss_rejects_visible_keypoint_outside_image():

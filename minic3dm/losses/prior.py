@@ -37,8 +37,8 @@ def _check_keypoints(keypoints, visibility, B: int, image_size: tuple[int, int])
 def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
                keypoints: torch.Tensor, visibility: torch.Tensor, basis_star: torch.Tensor,
                alpha_star: torch.Tensor, R_star: torch.Tensor, image_size: tuple[int, int],
-               w_alpha: float = 1.0, w_R: float = 1.0, eps: float = 0.1) -> torch.Tensor:
-    """Eq. (4): ``L_pr = 1/|V*| sum_{k in V*} ||B(Phi(y_k)) - B*_k||_eps
+               w_alpha: float = 1.0, w_R: float = 1.0, eps: float = 0.1, w_basis: float = 1.0) -> torch.Tensor:
+    """Eq. (4): ``L_pr = w_basis/|V*| sum_{k in V*} ||B(Phi(y_k)) - B*_k||_eps
     + w_alpha ||alpha - alpha*||_eps + w_R d_eps(R, R*)``.
 
     ``B(Phi(y_k))`` is the basis map sampled bilinearly at keypoint pixel ``y_k``; the
@@ -57,6 +57,7 @@ def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
         image_size: (H, W) of the input image.
         w_alpha, w_R: weights of the alpha and rotation terms (App. F: 1 and 1 or 10).
         eps: pseudo-Huber threshold of the basis and alpha terms (canonical units).
+        w_basis: weight of the basis term, 1 in the paper; 0 is Table 1's "no basis" ablation.
 
     Returns:
         () scalar, mean over the batch.
@@ -71,11 +72,13 @@ def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
     K = _check_keypoints(keypoints, visibility, B, image_size)
     check_float(basis_star, "basis_star", (B, K, 3, D1), f"(B, K, 3, D+1) = ({B}, {K}, 3, {D1})")
 
-    y = torch.where(visibility[..., None], keypoints, torch.zeros_like(keypoints))  # no NaN into grid_sample
-    basis_k = sample_at_pixels(basis_map.flatten(1, 2), y, image_size).unflatten(-1, (3, D1))  # (B, K, 3, D+1)
-    per_kp = pseudo_huber((basis_k - basis_star).flatten(2), eps)  # (B, K)
-    v = visibility.to(per_kp.dtype)
-    loss = ((per_kp * v).sum(1) / v.sum(1).clamp(min=1)).mean()
+    loss = basis_map.new_zeros(())
+    if w_basis:
+        y = torch.where(visibility[..., None], keypoints, torch.zeros_like(keypoints))  # no NaN into grid_sample
+        basis_k = sample_at_pixels(basis_map.flatten(1, 2), y, image_size).unflatten(-1, (3, D1))  # (B, K, 3, D+1)
+        per_kp = pseudo_huber((basis_k - basis_star).flatten(2), eps)  # (B, K)
+        v = visibility.to(per_kp.dtype)
+        loss = loss + w_basis * ((per_kp * v).sum(1) / v.sum(1).clamp(min=1)).mean()
     if w_alpha:
         loss = loss + w_alpha * pseudo_huber(alpha - alpha_star, eps).mean()
     if w_R:

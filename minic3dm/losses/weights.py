@@ -23,6 +23,8 @@ class LossWeights:
 
     Attributes:
         w_pr: NR-SFM prior L_pr, Eq. (4). App. F: 1.
+        w_basis: basis term inside L_pr (keypoint basis vs B*). Paper: 1; 0 is Table 1's
+            "no basis" ablation.
         w_alpha: alpha term inside L_pr. App. F: 1.
         w_R: rotation term d_eps(R, R*) inside L_pr. App. F: grid {1, 10}; 1 here.
         w_repro: projection self-consistency. None picks App. F's value by camera: 1 for
@@ -50,6 +52,7 @@ class LossWeights:
     """
 
     w_pr: float = 1.0
+    w_basis: float = 1.0
     w_alpha: float = 1.0
     w_R: float = 1.0
     w_repro: float | None = None
@@ -69,7 +72,7 @@ class LossWeights:
     mask_samples: int = 1000
 
     def __post_init__(self):
-        for name in ("w_pr", "w_alpha", "w_R", "w_percep", "w_emb_align", "w_mask", "w_tex_photo", "w_tex_percep"):
+        for name in ("w_pr", "w_basis", "w_alpha", "w_R", "w_percep", "w_emb_align", "w_mask", "w_tex_photo", "w_tex_percep"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.w_repro is not None and not self.w_repro >= 0:
