@@ -53,6 +53,7 @@ from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.evaluate import (c3dm_predictions, canonical_map_error, d_depth, fit_kappa_alignment,  # noqa: E402
                                mean_shape_depth, teacher_frame)
 from minic3dm.geometry import rotation_angle  # noqa: E402
+from minic3dm.io import write_text  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.demo import TEACHER_BASIS  # noqa: E402  (the teacher D per category)
 from minic3dm.teacher import fit_teacher  # noqa: E402
@@ -166,7 +167,7 @@ def write_section(path: Path, title: str, text: str) -> None:
             skipping = line.strip() == title
         if not skipping:
             out.append(line)
-    path.write_text("\n".join(out).rstrip() + "\n\n" + title + "\n\n" + text.rstrip() + "\n")
+    write_text(path, "\n".join(out).rstrip() + "\n\n" + title + "\n\n" + text.rstrip() + "\n")
 
 
 def main():

@@ -54,6 +54,7 @@ from minic3dm.evaluate import (ICPSettings, align_for_pcl, c3dm_clouds, c3dm_pre
                                canonical_map_error, chamfer, d_depth, fit_kappa_alignment, fscore_curve, gt_cloud,
                                keypoint_clouds, mean_shape_depth, rigid_teacher, teacher_frame, template_points)
 from minic3dm.demo import TEACHER_BASIS  # noqa: E402
+from minic3dm.io import save_figure  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.nrsfm.c3dpo import C3DPOConfig  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
@@ -287,8 +288,7 @@ def figures(results: dict, fig2_category: str, out: Path) -> list[Path]:
         ax.legend()
         fig.tight_layout()
         paths.append(out / "fig2_dpcl_vs_D.png")
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        save_figure(paths[-1], fig)
     fig, axes = plt.subplots(1, len(results), figsize=(4.2 * len(results), 3.4), squeeze=False)
     for ax, (cat, res) in zip(axes[0], results.items()):
         for label, r in res["table2"].items():
@@ -299,8 +299,7 @@ def figures(results: dict, fig2_category: str, out: Path) -> list[Path]:
     fig.suptitle("Figure 3 analogue: F-score of the aligned point clouds")
     fig.tight_layout()
     paths.append(out / "fig3_fscore.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    save_figure(paths[-1], fig)
     return paths
 
 

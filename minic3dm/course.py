@@ -24,6 +24,8 @@ from pathlib import Path
 
 import nbformat
 
+from minic3dm.io import write_text
+
 NOTEBOOKS_DIR = Path(__file__).resolve().parent.parent / "notebooks"
 BEGIN, END = "### BEGIN SOLUTION", "### END SOLUTION"
 _CHECK_CALL = re.compile(r"""checks\.check\(\s*["']([A-Za-z0-9_]+)["']""")
@@ -110,7 +112,7 @@ def write_exercises(out_dir: Path, notebooks: list[Path]) -> list[Path]:
         if not has_solutions(nb):
             raise ValueError(f"{src} has no {BEGIN!r} markers")
         out_dir.mkdir(parents=True, exist_ok=True)
-        nbformat.write(student_version(nb), target)
+        write_text(target, nbformat.writes(student_version(nb)))
         written.append(target)
     return written
 

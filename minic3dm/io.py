@@ -26,8 +26,11 @@ def _as_array(x, name: str) -> np.ndarray:
     return x
 
 
-def _replace_atomically(path, write) -> None:
-    """Calls ``write(tmp_path)`` and moves the result over ``path``."""
+def replace_atomically(path, write) -> None:
+    """Calls ``write(tmp_path)`` and moves the result over ``path``: a reader never sees half a file.
+
+    Pass a file object, not a name, to writers that append a suffix (``np.savez``).
+    """
     path = os.fspath(path)
     tmp = f"{path}.tmp"
     try:
@@ -76,14 +79,14 @@ def write_ply(path, points, colors=None) -> None:
             f.write(("\n".join(header) + "\n").encode("ascii"))
             f.write(vertices.tobytes())
 
-    _replace_atomically(path, write)
+    replace_atomically(path, write)
 
 
 def write_text(path, text: str) -> None:
     """Writes ``text`` (UTF-8) to ``path``, atomically."""
     if not isinstance(text, str):
         raise ValueError(f"text must be a str, got {type(text).__name__}")
-    _replace_atomically(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    replace_atomically(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
 
 
 def save_png(path, image) -> None:
@@ -97,7 +100,7 @@ def save_png(path, image) -> None:
         if not (np.isfinite(A).all() and A.min() >= 0 and A.max() <= 1):
             raise ValueError("float images must be finite and in [0, 1]")
         A = np.round(A * 255).astype(np.uint8)
-    _replace_atomically(path, lambda tmp: Image.fromarray(A).save(tmp, format="PNG"))
+    replace_atomically(path, lambda tmp: Image.fromarray(A).save(tmp, format="PNG"))
 
 
 def save_figure(path, figure) -> None:
@@ -105,6 +108,6 @@ def save_figure(path, figure) -> None:
     import matplotlib.pyplot as plt
 
     try:
-        _replace_atomically(path, lambda tmp: figure.savefig(tmp, format="png", dpi=100, bbox_inches="tight"))
+        replace_atomically(path, lambda tmp: figure.savefig(tmp, format="png", dpi=100, bbox_inches="tight"))
     finally:
         plt.close(figure)

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from minic3dm.geometry import CAMERA_MODELS
-from minic3dm.io import save_png
+from minic3dm.io import replace_atomically, save_png
 
 ANNOTATIONS = "annotations.npz"
 GROUND_TRUTH = "ground_truth.npz"
@@ -228,6 +228,11 @@ def load_user_dataset(path) -> UserDataset:
     return UserDataset(samples, names)
 
 
+def _savez(path, savez, arrays: dict) -> None:
+    with open(path, "wb") as f:  # a file object: np.savez would append ".npz" to a name
+        savez(f, **arrays)
+
+
 def save_user_dataset(dataset, path, ground_truth: bool = True) -> None:
     """Writes a sequence of sample dicts (``data_synth.make_dataset``, ``UserDataset``) in
     the layout of the module docstring, images named ``000000.png``, ``000001.png``, ...
@@ -257,6 +262,7 @@ def save_user_dataset(dataset, path, ground_truth: bool = True) -> None:
                    "intrinsics": stack("intrinsics").astype(np.float32), "camera": np.array(rows[0]["camera"]),
                    "instance_ids": (stack("instance_id").astype(np.int64) if all("instance_id" in s for s in rows)
                                     else np.arange(N))}
-    np.savez(root / ANNOTATIONS, **annotations)
+    replace_atomically(root / ANNOTATIONS, lambda tmp: _savez(tmp, np.savez, annotations))
     if ground_truth and all(k in s for s in rows for k in GROUND_TRUTH_KEYS):
-        np.savez_compressed(root / GROUND_TRUTH, **{k: stack(k).astype(np.float32) for k in GROUND_TRUTH_KEYS})
+        truth = {k: stack(k).astype(np.float32) for k in GROUND_TRUTH_KEYS}
+        replace_atomically(root / GROUND_TRUTH, lambda tmp: _savez(tmp, np.savez_compressed, truth))
