@@ -69,7 +69,19 @@ F_AT = 0.2  # the F-score threshold of Table 2
 
 @dataclasses.dataclass
 class Settings:
-    """Sizes of the run; ``QUICK`` is the smoke-test version."""
+    """Sizes of the run; ``QUICK`` is the smoke-test version.
+
+    Attributes:
+        categories: the categories of the tables; n_train / n_test: rendered training images
+            and held-out images of new instances; image_size: H = W.
+        minutes / steps: the training budget of every run (wall clock, or a step count).
+        fresh_pool / fresh_every: fresh samples per pool and steps between pools (``TrainConfig``).
+        teacher_steps / teacher_refine_steps: C3DPO's two stages (None: ``C3DPOConfig``'s).
+        predict_refine_steps: refinement steps when the teacher lifts fresh samples.
+        points: points per cloud for d_pcl; n_align: training images for the kappa alignment.
+        fig2_category / fig2_extra_D: Figure 2's category and basis sizes beyond 0 and the default.
+        n_init / icp: ICP initialisations and settings (``minic3dm.evaluate.d_pcl``).
+    """
 
     categories: tuple = ("car", "face", "bird")
     n_train: int = 2000  # C3DPO on car needs ~2000 frames (notebook 3)
