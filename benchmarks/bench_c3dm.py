@@ -5,7 +5,7 @@ Setting (per category, per seed):
    fixed held-out set ``make_dataset(category, n_test, seed=7)`` of other instances, 64 x 64.
 2. Teacher: ``minic3dm.teacher.fit_teacher`` (C3DPO) on the training keypoints only (orthographic: image-plane units from
    ``unproject_orthographic``; perspective: pixels and K), ``n_basis`` = ``--n-basis``
-   (default ``TEACHER_BASIS``).
+   (default ``minic3dm.teacher.teacher_basis``).
 3. C3DM: ``train_c3dm`` for ``--minutes`` of wall-clock training (rendering, teacher fit and
    evaluation not counted; ``--steps`` trains a fixed number of steps instead, which makes
    ablations comparable on a shared machine), fresh samples on by default (``--fresh-pool``; 0 trains on the
@@ -55,8 +55,7 @@ from minic3dm.evaluate import (c3dm_predictions, canonical_map_error, d_depth, f
 from minic3dm.geometry import rotation_angle  # noqa: E402
 from minic3dm.io import write_text  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
-from minic3dm.demo import TEACHER_BASIS  # noqa: E402  (the teacher D per category)
-from minic3dm.teacher import fit_teacher  # noqa: E402
+from minic3dm.teacher import fit_teacher, teacher_basis  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
 
@@ -65,7 +64,7 @@ TEST_SEED = 7
 # App. F: the mask loss for faces, not cars; w_R and w_emb_align from App. F's grid {1, 10},
 # picked on 800-step runs (cars: 10 and 10 improved every metric; faces: 10 for emb-align
 # doubled the canonical-map error, so 1 and 1). The car pick was made with the D = 5 teacher
-# (see TEACHER_BASIS) and not re-checked with D = 3.
+# (see minic3dm.teacher.TEACHER_BASIS) and not re-checked with D = 3.
 CATEGORY_WEIGHTS = {"car": {"w_R": 10.0, "w_emb_align": 10.0}, "face": {"w_mask": 1.0}}
 ABLATIONS = {
     "no repro": ("weights", {"w_repro": 0.0}),
@@ -183,7 +182,7 @@ def main():
     parser.add_argument("--n-train", type=int, default=2000)
     parser.add_argument("--n-test", type=int, default=200)
     parser.add_argument("--n-basis", type=int, default=None,
-                        help="teacher basis size D (default: TEACHER_BASIS, else the category's n_alpha)")
+                        help="teacher basis size D (default: minic3dm.teacher.teacher_basis)")
     parser.add_argument("--fresh-pool", type=int, default=200, help="samples per fresh pool; 0: fixed training set")
     parser.add_argument("--fresh-every", type=int, default=40, help="steps between fresh pools")
     parser.add_argument("--predict-refine-steps", type=int, default=100,
@@ -196,7 +195,7 @@ def main():
     torch.set_num_threads(args.threads)
 
     category = get_category(args.category)
-    n_basis = args.n_basis or TEACHER_BASIS.get(args.category) or category.n_alpha
+    n_basis = args.n_basis or teacher_basis(category)
     test = make_dataset(category, args.n_test, seed=TEST_SEED, image_size=args.image_size, progress=False)
     rows = []
     variants = ["full"] + ([v for v in ABLATIONS if v != "no mask" or CATEGORY_WEIGHTS[args.category].get("w_mask")]

@@ -8,7 +8,7 @@ Fixed seeds, CPU, progress bars. Per category (car: perspective; face, bird: ort
 1. Data: ``make_dataset(category, n_train, seed=1000)`` (teacher fit, kappa bank, kappa
    alignment) and a held-out set ``make_dataset(category, n_test, seed=7)`` of other instances.
    C3DM itself trains on fresh pools (``synthetic_source``), as ``bench_c3dm.py`` does.
-2. Teacher: ``minic3dm.teacher.fit_teacher`` (C3DPO) on the training keypoints, D = ``minic3dm.demo.TEACHER_BASIS`` (car: 3), else the category's number of modes.
+2. Teacher: ``minic3dm.teacher.fit_teacher`` (C3DPO) on the training keypoints, D = ``minic3dm.teacher.teacher_basis`` (car: 3), else the category's number of modes.
 3. C3DM runs, each for ``--minutes`` of wall-clock training (``--steps`` for a fixed count):
    Table 1's variants (full and one loss off at a time) and a rigid C3DM (D = 0) trained under
    ``rigid_teacher``; for Figure 2 (``--fig2-category``) also C3DM with teachers of other D.
@@ -53,12 +53,11 @@ from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.evaluate import (ICPSettings, align_for_pcl, c3dm_clouds, c3dm_predictions,  # noqa: E402
                                canonical_map_error, chamfer, d_depth, fit_kappa_alignment, fscore_curve, gt_cloud,
                                keypoint_clouds, mean_shape_depth, rigid_teacher, teacher_frame, template_points)
-from minic3dm.demo import TEACHER_BASIS  # noqa: E402
 from minic3dm.io import save_figure  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.nrsfm.c3dpo import C3DPOConfig  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
-from minic3dm.teacher import fit_teacher as fit_c3dpo_teacher, lift  # noqa: E402
+from minic3dm.teacher import fit_teacher as fit_c3dpo_teacher, lift, teacher_basis  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
 
 TRAIN_SEED, TEST_SEED, RUN_SEED = 1000, 7, 0
@@ -180,11 +179,6 @@ class Context:
     def depth_error(self, depth: torch.Tensor) -> float:
         return float(d_depth(depth, arrays(self.test, "depth"), arrays(self.test, "mask"), flip=self.flip,
                              relative=True).mean())
-
-
-def teacher_basis(category) -> int:
-    """The teacher's D: ``minic3dm.demo.TEACHER_BASIS`` where set (car: 3), else the category's."""
-    return TEACHER_BASIS.get(category.name) or category.n_alpha
 
 
 def prepare(name: str, s: Settings) -> Context:

@@ -4,8 +4,8 @@ A checkpoint holds the model (config + weights), the optimiser state, the state 
 random generator the loop owns (batch sampler, sphere samples), the step counter and the
 loss history. Resuming from it gives the same numbers as never having stopped.
 
-Writes are atomic: the file goes to ``path + ".tmp"`` and is moved over ``path`` with
-``os.replace``, so a run killed mid-write leaves the previous checkpoint intact.
+Writes are atomic (``minic3dm.io.replace_atomically``): a run killed mid-write leaves the
+previous checkpoint intact.
 """
 from __future__ import annotations
 
@@ -13,13 +13,12 @@ import os
 
 import torch
 
+from minic3dm.io import replace_atomically
+
 
 def save_checkpoint(path: str | os.PathLike, state: dict) -> None:
     """Writes ``state`` (tensors, dicts, lists, numbers, strings) to ``path`` atomically."""
-    path = os.fspath(path)
-    tmp = f"{path}.tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    replace_atomically(path, lambda tmp: torch.save(state, tmp))
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict:

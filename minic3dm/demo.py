@@ -47,7 +47,7 @@ from minic3dm.evaluate import (c3dm_clouds, c3dm_predictions, canonical_map_erro
                                template_points)
 from minic3dm.io import save_figure, write_ply, write_text
 from minic3dm.nrsfm import C3DPOConfig
-from minic3dm.teacher import fit_teacher, lift
+from minic3dm.teacher import fit_teacher, lift, teacher_basis
 from minic3dm.train import TrainConfig, train_c3dm
 from minic3dm.userdata import UserDataError, load_user_dataset
 
@@ -93,13 +93,6 @@ def _device(text: str) -> str:
     return text
 
 
-# The C3DPO teacher's basis size D per category where the category's own number of
-# deformation modes is a poor choice. Car: 3, not 5: with D = 5 the fit absorbs part of the
-# viewpoint into the shape codes (rotation error of R* after the best frame alignment 26.7 deg
-# mean on 2000 images, seed 0), with D = 3 it is 2.4 deg (but 29 deg on the seed-1 data:
-# C3DPO on car is not yet reliable, see benchmarks/RESULTS.md). With 600 to 1200 car frames
-# C3DPO does no better than flat depth; 2000 are needed (notebook 3).
-TEACHER_BASIS = {"car": 3}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -113,11 +106,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--device", type=_device, default="cpu", help="torch device for C3DM (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the data, teacher and training (>= 0)")
     parser.add_argument("--n-train", type=_positive(int), default=2000,
-                        help="rendered training images (default 2000: C3DPO on car needs them, see TEACHER_BASIS)")
+                        help="rendered training images (default 2000: C3DPO on car needs them, see minic3dm.teacher)")
     parser.add_argument("--n-test", type=_positive(int), default=40, help="rendered held-out images (default 40)")
     parser.add_argument("--image-size", type=_positive(int), default=64, help="rendered image side, a multiple of 16")
     parser.add_argument("--n-basis", type=_positive(int), default=None,
-                        help="shape basis size D (default: TEACHER_BASIS, else the category's; C3DPO's default for --data)")
+                        help="shape basis size D (default: minic3dm.teacher.teacher_basis; C3DPO's default for --data)")
     parser.add_argument("--teacher-steps", type=_positive(int), default=None,
                         help="C3DPO steps of each stage, fit and refinement (default: C3DPOConfig's 600 / 1500)")
     args = parser.parse_args(argv)
@@ -301,7 +294,7 @@ def main(argv=None) -> dict:
         from data_synth import get_category
         category = get_category(args.category)
         train, test = synthetic_data(category, args.n_train, args.n_test, args.image_size, args.seed)
-        n_basis = args.n_basis or TEACHER_BASIS.get(args.category) or category.n_alpha
+        n_basis = args.n_basis or teacher_basis(category)
     print(f"data: {len(train)} training and {len(test)} held-out images, {train[0]['camera']} camera", flush=True)
     teacher = fit_demo_teacher(train, n_basis, args.seed, args.teacher_steps)
     config = TrainConfig(max_steps=args.steps, max_minutes=None if args.steps else args.minutes, seed=args.seed,

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from minic3dm import geometry
+from minic3dm.io import replace_atomically
 from minic3dm.losses.maps import check_masks, flatten_map, map_pixel_centres
 from minic3dm.nets import BasisMLP, Backbone, CanonicalMapHead, GlobalHeads, TextureMLP, check_images_masks, deform
 
@@ -109,6 +110,11 @@ class C3DMConfig:
         self.intrinsics = tuple(tuple(float(v) for v in row) for row in self.intrinsics)
         if not (isinstance(self.D, int) and self.D >= 0):
             raise ValueError(f"D must be an int >= 0, got {self.D!r}")
+        if len(self.widths) != 4 or min(self.widths) < 1:
+            raise ValueError(f"widths must be 4 positive channel counts (the four backbone stages), got {self.widths!r}")
+        for name in ("D_beta", "fused_channels", "phi_hidden", "head_hidden", "mlp_hidden"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
         if not (isinstance(self.image_size, int) and self.image_size > 0 and self.image_size % 16 == 0):
             raise ValueError(f"image_size must be a positive multiple of 16, got {self.image_size!r}")
         if len(self.intrinsics) != 3 or any(len(row) != 3 for row in self.intrinsics):
@@ -387,10 +393,9 @@ class C3DM(nn.Module):
         return self.C(kappa_full, beta_a) * mask_b
 
     def save(self, path: str | os.PathLike) -> None:
-        """Writes config + weights atomically (a temporary file, then ``os.replace``)."""
-        tmp = f"{os.fspath(path)}.tmp"
-        torch.save({"config": asdict(self.config), "state_dict": self.state_dict()}, tmp)
-        os.replace(tmp, path)
+        """Writes config + weights atomically (``minic3dm.io.replace_atomically``)."""
+        blob = {"config": asdict(self.config), "state_dict": self.state_dict()}
+        replace_atomically(path, lambda tmp: torch.save(blob, tmp))
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> "C3DM":

@@ -24,7 +24,7 @@ builds the ``(B, B)`` matrix the min-k loss uses to skip same-instance pairs.
 Pools. Training draws its batches from a ``TrainingPool``: samples (a sequence of sample
 dicts), their teacher targets ``alpha*``, ``R*`` and a ``BatchSampler`` over them. The pool is
 either the training set with the teacher's own fit, or (``fresh_pool``) samples newly rendered
-by a ``fresh_source`` with targets from ``teacher.predict`` on their keypoints.
+by a ``fresh_source`` with targets from ``teacher.lift`` (``teacher.predict`` on their keypoints).
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ from typing import Callable, Sequence
 
 import torch
 
-from minic3dm.teacher import teacher_predict
+from minic3dm.teacher import lift
 
 FRESH_SEED_BASE = 10**9
 """Fresh pools are rendered with seeds from here up (``fresh_seed``); keep held-out sets
@@ -275,8 +275,6 @@ def fresh_pool(source: Callable[[int, int], Sequence[dict]], n: int, seed: int, 
     check_samples(samples, "fresh_source(...)")
     if samples[0]["camera"] != camera:
         raise ValueError(f"fresh_source renders camera {samples[0]['camera']!r}, the dataset has {camera!r}")
-    kp = torch.stack([s["keypoints"] for s in samples])
-    vis = torch.stack([s["keypoint_visibility"] for s in samples])
-    K = torch.stack([s["intrinsics"] for s in samples]).to(kp.dtype)
-    alpha_star, R_star = teacher_predict(teacher, kp, vis, K, camera)
+    lifted = lift(teacher, samples)
+    alpha_star, R_star = lifted.alpha.detach().float().cpu(), lifted.R.detach().float().cpu()
     return TrainingPool(samples, alpha_star, R_star, seed=seed, **pool_options)

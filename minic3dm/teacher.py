@@ -19,6 +19,20 @@ from minic3dm import geometry
 from minic3dm.nrsfm import C3DPOConfig, C3DPOResult, fit_c3dpo
 
 
+# The teacher's basis size D per category where the category's own number of deformation modes
+# is a poor choice. Car: 3, not 5: with D = 5 the fit absorbs part of the viewpoint into the
+# shape codes (rotation error of R* after the best frame alignment 26.7 deg mean on 2000 images,
+# seed 0), with D = 3 it is 2.4 deg (but 29 deg on the seed-1 data: C3DPO on car is not yet
+# reliable, see benchmarks/RESULTS.md). With 600 to 1200 car frames C3DPO does no better than
+# flat depth; 2000 are needed (notebook 3).
+TEACHER_BASIS = {"car": 3}
+
+
+def teacher_basis(category) -> int:
+    """The teacher's D for a ``data_synth`` category: ``TEACHER_BASIS``, else its ``n_alpha``."""
+    return TEACHER_BASIS.get(category.name) or category.n_alpha
+
+
 def _stack(samples: Sequence[dict], key: str) -> torch.Tensor:
     return torch.stack([torch.as_tensor(s[key]) for s in samples])
 
@@ -69,17 +83,3 @@ def lift(teacher: C3DPOResult, samples: Sequence[dict]) -> C3DPOResult:
     kp, vis, extra = teacher_inputs(samples)
     return teacher.predict(kp, vis, **extra)
 
-
-def teacher_predict(teacher, keypoints: torch.Tensor, visibility: torch.Tensor, K: torch.Tensor,
-                    camera_model: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """alpha* (N, D) and R* (N, 3, 3) for new keypoints (N, K, 2) in pixels, from ``teacher.predict``.
-
-    Args:
-        teacher: a fitted teacher; keypoints: (N, K, 2) pixels; visibility: (N, K);
-        K: (N, 3, 3) intrinsics; camera_model: ``"orthographic"`` or ``"perspective"``.
-    """
-    if camera_model == "orthographic":
-        result = teacher.predict(geometry.unproject_orthographic(keypoints, K), visibility)
-    else:
-        result = teacher.predict(keypoints, visibility, intrinsics=K)
-    return result.alpha.detach().float().cpu(), result.R.detach().float().cpu()

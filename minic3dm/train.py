@@ -107,6 +107,12 @@ class TrainConfig:
     def __post_init__(self):
         if self.max_steps is None and self.max_minutes is None:
             raise ValueError("max_steps and max_minutes must not both be None (training would not stop)")
+        if self.max_steps is not None and not (isinstance(self.max_steps, int) and self.max_steps >= 1):
+            raise ValueError(f"max_steps must be None or an int >= 1, got {self.max_steps!r}")
+        if self.max_minutes is not None and not (isinstance(self.max_minutes, (int, float)) and self.max_minutes > 0):
+            raise ValueError(f"max_minutes must be None or a number > 0, got {self.max_minutes!r}")
+        if not (isinstance(self.lr, (int, float)) and 0 < self.lr < float("inf")):
+            raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
         if self.optimiser not in ("adam", "sgd"):
             raise ValueError(f"optimiser must be 'adam' or 'sgd', got {self.optimiser!r}")
         if self.lr_schedule not in ("cosine", "constant"):

@@ -192,6 +192,10 @@ def test_bad_inputs_raise_named_errors(sphere_scene):
         model(torch.rand(1, 3, 64, 64), torch.ones(1, 1, 64, 64, dtype=torch.bool))
     with pytest.raises(ValueError, match="camera model"):
         CameraSpec("fisheye", model.config.K)
+    with pytest.raises(ValueError, match="widths must be 4"):
+        C3DMConfig(widths=(16, 32, 64))
+    with pytest.raises(ValueError, match="mlp_hidden must be"):
+        C3DMConfig(mlp_hidden=0)
     with pytest.raises(ValueError, match="alpha must have shape"):
         model.full_shape(torch.zeros(2, 5), torch.eye(3).expand(2, 3, 3), torch.randn(10, 3))
     with pytest.raises(ValueError, match="image_size"):

@@ -123,6 +123,10 @@ def test_bad_inputs_raise_named_errors(car):
         train_c3dm(data, short, tiny_config(data, 5))
     with pytest.raises(ValueError, match="teacher has D = 5"):
         train_c3dm(data, teacher, tiny_config(data, 3))
+    for bad, message in ((dict(lr=0.0), "lr must be"), (dict(max_minutes=-1.0), "max_minutes must be"),
+                         (dict(max_steps=0), "max_steps must be")):
+        with pytest.raises(ValueError, match=message):
+            TrainConfig(**bad)
     with pytest.raises(ValueError, match="must not both be None"):
         TrainConfig(max_steps=None, max_minutes=None)
 
