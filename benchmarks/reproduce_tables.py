@@ -387,7 +387,7 @@ def main():
         f"- command: `python benchmarks/reproduce_tables.py {' '.join(sys.argv[1:])}`; whole run {total:.1f} min wall",
         f"- {platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} torch thread(s), "
         f"{workers} ICP process(es); load average at the end: {load}",
-        f"- per category: teacher C3DPO on {s.n_train} training images (D = the category's modes), C3DM {budget} "
+        f"- per category: teacher C3DPO on {s.n_train} training images (D = minic3dm.teacher.teacher_basis: car 3, else the category's modes), C3DM {budget} "
         f"per run on fresh pools of {s.fresh_pool} every {s.fresh_every} steps, seed {RUN_SEED}; held-out set: "
         f"{s.n_test} images of new instances (seed {TEST_SEED})",
         f"- d_pcl: {s.points} predicted and {s.points} ground-truth points, ground truth isotropically normalised "
