@@ -220,22 +220,31 @@ class BasisMLP(nn.Module):
     pixels; the basis is 0 elsewhere.
     """
 
-    def __init__(self, D: int = 10, hidden: int = 128):
+    def __init__(self, D: int = 10, hidden: int = 128, sphere_residual: bool = False):
         super().__init__()
         self.D = D
+        self.sphere_residual = sphere_residual
         self.mlp = PointMLP(3, 3 * (D + 1), hidden)
+
+    def _basis(self, kappa: torch.Tensor) -> torch.Tensor:
+        """(..., 3) points on S^2 -> (..., 3, D+1); with ``sphere_residual`` the mean shape is
+        ``kappa + MLP_0(kappa)``."""
+        basis = self.mlp(kappa).unflatten(-1, (3, self.D + 1))
+        if self.sphere_residual:
+            basis = basis + F.pad(kappa.unsqueeze(-1), (0, self.D))
+        return basis
 
     def forward(self, kappa: torch.Tensor, support: torch.Tensor | None = None) -> torch.Tensor:
         _check_kappa(kappa)
         if kappa.dim() == 4:
             if support is not None:
                 _check_support(support, kappa)
-            out = _per_pixel(self.mlp, kappa.permute(0, 2, 3, 1), support)  # (B, H', W', 3(D+1))
-            B, Hp, Wp, _ = out.shape
+            out = _per_pixel(lambda p: self._basis(p).flatten(-2), kappa.permute(0, 2, 3, 1), support)
+            B, Hp, Wp, _ = out.shape  # (B, H', W', 3(D+1))
             return out.reshape(B, Hp, Wp, 3, self.D + 1).permute(0, 3, 4, 1, 2)
         if support is not None:
             raise ValueError("support applies to kappa maps (B, 3, H', W') only")
-        return self.mlp(kappa).unflatten(-1, (3, self.D + 1))
+        return self._basis(kappa)
 
 
 class TextureMLP(nn.Module):

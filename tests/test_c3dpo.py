@@ -148,3 +148,21 @@ def test_predict_checks_camera_arguments():
         r.predict(d["keypoints"], d["visibility"], intrinsics=torch.eye(3))
     with pytest.raises(ValueError, match="keypoints"):
         r.predict(d["keypoints"][..., :1], d["visibility"])
+
+
+def test_mirror_start_recovers_the_handedness(monkeypatch):
+    # The rigid factorisation fixes the shape only up to a reflection. Started from the
+    # wrong-handed (mirrored) shape, a single fit ends wrong-handed; mirror_start also fits
+    # from the reflection of that start and keeps the lower final loss. Measured (no flip
+    # forgiven): single fit 0.84, mirror_start 0.016. Thresholds 0.3 / 0.05.
+    import minic3dm.nrsfm.c3dpo as c3dpo
+    y, K, X = _perspective_lowrank(300, seed=1)
+    rigid = c3dpo._rigid_mean_shape
+    monkeypatch.setattr(c3dpo, "_rigid_mean_shape", lambda views: rigid(views) * torch.tensor([1.0, 1.0, -1.0]))
+    config = C3DPOConfig(n_basis=3, n_steps=300, n_refine_steps=500)
+    errors = {}
+    for mirror_start in (False, True):
+        r = fit_c3dpo(y, None, camera=K, config=C3DPOConfig(**{**config.__dict__, "mirror_start": mirror_start}),
+                      progress=False)
+        errors[mirror_start] = normalised_error(r.keypoints_3d, X, flip=False, scale_align=True).mean().item()
+    assert errors[False] > 0.3 and errors[True] < 0.05

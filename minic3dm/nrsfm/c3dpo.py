@@ -69,6 +69,14 @@ class C3DPOConfig:
         n_refine_steps: Adam steps of stage 2 (per-frame refinement); 0 skips it.
         refine_lr: its initial learning rate (cosine decay to 0).
         seed: the one seed of every random draw (initialisation, batches, augmentation).
+        mirror_start: perspective only: fit twice, from the rigid factorisation's mean shape
+            and from its mirror image (depth negated), and keep the fit with the lower final
+            refinement loss. The rigid factorisation is an orthographic model, so its shape is
+            determined only up to this reflection (the Necker ambiguity); perspective breaks
+            the tie, but a start on the wrong side does not cross over. Measured on car
+            (2000 frames, D = 3, seed 2): the plain start ends at a 61 deg mean rotation error
+            (refinement loss 0.0062), the mirrored one at 1.7 deg (0.00035). It doubles the fit
+            time. Orthographic fits ignore it (the two starts are equivalent there).
     """
 
     n_basis: int = 4
@@ -86,6 +94,7 @@ class C3DPOConfig:
     n_refine_steps: int = 1500
     refine_lr: float = 1e-2
     seed: int = 0
+    mirror_start: bool = True
 
 
 @dataclass
@@ -180,12 +189,30 @@ def fit_c3dpo(keypoints: torch.Tensor, visibility: torch.Tensor | None = None, c
     device = torch.device(device) if device is not None else (
         keypoints.device if torch.is_tensor(keypoints) else torch.device("cpu"))
     views = _prepare_views(keypoints, visibility, camera, device)
+    rigid = _rigid_mean_shape(views)
+    starts = [rigid]
+    if views.perspective and config.mirror_start:
+        starts.append(rigid * torch.tensor([1.0, 1.0, -1.0], dtype=rigid.dtype, device=rigid.device))
+    fits = [_fit_from(start, views, config, device, progress) for start in starts]
+    return min(fits, key=_final_loss)
 
+
+def _final_loss(fit: C3DPOResult) -> float:
+    """The loss a fit ended on: its last refinement step, else its last 50 stage-1 steps."""
+    if fit.history["refine"]:
+        return fit.history["refine"][-1]
+    tail = fit.history["reprojection"][-50:]
+    return sum(tail) / len(tail)
+
+
+def _fit_from(mean_shape: torch.Tensor, views: "_Views", config: C3DPOConfig, device,
+              progress: bool) -> C3DPOResult:
+    """Both stages from one initial mean shape (K, 3) in normalised units."""
     generator = torch.Generator().manual_seed(config.seed)
     model = C3DPOModel(views.q.shape[1], config.n_basis, config.n_hypotheses, config.hidden, config.n_layers,
                        unit_mean=views.perspective, generator=generator).to(device)
     with torch.no_grad():
-        model.basis.mean.copy_(_rigid_mean_shape(views))
+        model.basis.mean.copy_(mean_shape)
     history = _train(model, views, config, generator, progress)
     with torch.no_grad():
         alpha, R = _initial_guess(model, views, config.eps)
@@ -262,6 +289,8 @@ def _check_config(config: C3DPOConfig) -> None:
         value = getattr(config, name)
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise ValueError(f"config.{name} must be a finite number > 0, got {value!r}.")
+    if not isinstance(config.mirror_start, bool):
+        raise ValueError(f"config.mirror_start must be True or False, got {config.mirror_start!r}.")
     if not 0 <= config.warmup < 1:
         raise ValueError(f"config.warmup must be in [0, 1), got {config.warmup!r}.")
     for name in ("canonicalization_weight", "deformation_weight"):
