@@ -111,6 +111,23 @@ def test_support_evaluates_the_mlps_only_there_with_the_same_values(nets):
         B(kappa, support[:, :, :2])
 
 
+def test_sphere_residual_adds_kappa_to_the_mean_shape_only():
+    # B_0(kappa) = kappa + MLP_0(kappa), the basis vectors unchanged; maps keep 0 off the support.
+    torch.manual_seed(3)
+    plain = BasisMLP(D=2, hidden=16)
+    torch.manual_seed(3)
+    residual = BasisMLP(D=2, hidden=16, sphere_residual=True)
+    g = torch.Generator().manual_seed(4)
+    kappa = torch.nn.functional.normalize(torch.randn(2, 3, 4, 5, generator=g), dim=1)
+    support = torch.rand(2, 1, 4, 5, generator=g) > 0.5
+    diff = residual(kappa, support) - plain(kappa, support)  # (2, 3, 3, 4, 5)
+    assert torch.allclose(diff[:, :, 0], kappa * support, atol=1e-6)
+    assert (diff[:, :, 1:] == 0).all()
+    points = kappa.permute(0, 2, 3, 1).reshape(2, 20, 3)
+    diff_points = residual(points) - plain(points)  # (2, 20, 3, 3)
+    assert torch.allclose(diff_points[..., 0], points, atol=1e-6) and (diff_points[..., 1:] == 0).all()
+
+
 def test_texture_mlp_on_points():
     C = TextureMLP(D_beta=4)
     rgb = C(torch.nn.functional.normalize(torch.randn(2, 7, 3), dim=-1), torch.randn(2, 4))
