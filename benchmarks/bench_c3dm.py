@@ -27,8 +27,8 @@ Setting (per category, per seed):
      on 200 training images (``fit_kappa_alignment``) and applied to the held-out ones.
    - rotation error (degrees) after the same teacher-to-object frame alignment, and the
      texture error (mean absolute RGB error of C(kappa; beta) on the mask, App. B).
-5. ``--ablations``: the full loss stack against runs with one loss switched off (and the
-   photometric instead of the filter-bank features).
+5. ``--ablations [NAME ...]``: the full loss stack against runs with one loss switched off (and
+   the photometric instead of the filter-bank features); no names: every ablation.
 
 Run: ``python benchmarks/bench_c3dm.py --category car --minutes 5 --seeds 0 1 2 [--ablations]``
 (``--help`` for the rest). Prints a markdown table; ``--results benchmarks/RESULTS.md`` also
@@ -61,11 +61,14 @@ from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
 
 SECTION = "## C3DM: {category}"
 TEST_SEED = 7
-# App. F: the mask loss for faces, not cars; w_R and w_emb_align from App. F's grid {1, 10},
-# picked on 800-step runs (cars: 10 and 10 improved every metric; faces: 10 for emb-align
-# doubled the canonical-map error, so 1 and 1). The car pick was made with the D = 5 teacher
-# (see minic3dm.teacher.TEACHER_BASIS) and not re-checked with D = 3.
-CATEGORY_WEIGHTS = {"car": {"w_R": 10.0, "w_emb_align": 10.0}, "face": {"w_mask": 1.0}}
+# App. F: the mask loss for faces, not cars. Cars: w_percep 1 instead of App. F's 0.1, and w_R,
+# w_emb_align at 1 (App. F's grid {1, 10}). Measured on car seed 0 (1500 steps, D = 3 teacher,
+# sphere residual; d_depth / template at pred R / kappa err / rot err): w_R = w_emb_align = 10,
+# w_percep 0.1: 0.474 / 0.391 / 21.5 / 15.7; emb-align 1: 0.439 / 0.370 / 21.2 / 14.8; + percep 1:
+# 0.411 / 0.306 / 17.3 / 11.6; emb-align 1 + w_R 1: 0.389 / 0.282 / 19.2 / 11.7; all three (the
+# choice): 0.361 / 0.296 / 19.0 / 12.7. Faces keep App. F (percep 1 at 1200 steps: 0.278 / 0.310 /
+# 9.3 deg against 0.281 / 0.303 / 9.6 with 0.1).
+CATEGORY_WEIGHTS = {"car": {"w_percep": 1.0}, "face": {"w_mask": 1.0}}
 ABLATIONS = {
     "no repro": ("weights", {"w_repro": 0.0}),
     "no percep": ("weights", {"w_percep": 0.0}),
@@ -176,7 +179,8 @@ def main():
     parser.add_argument("--steps", type=int, default=None,
                         help="train for this many steps instead of --minutes (load-independent comparisons)")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--ablations", action="store_true", help="also run each single-loss ablation")
+    parser.add_argument("--ablations", nargs="*", choices=sorted(ABLATIONS), default=None,
+                        help="also run these single-loss ablations (no names: all of them)")
     parser.add_argument("--ablation-seeds", type=int, nargs="+", default=None,
                         help="seeds of the ablation runs (default: the first of --seeds)")
     parser.add_argument("--n-train", type=int, default=2000)
@@ -198,8 +202,10 @@ def main():
     n_basis = args.n_basis or teacher_basis(category)
     test = make_dataset(category, args.n_test, seed=TEST_SEED, image_size=args.image_size, progress=False)
     rows = []
-    variants = ["full"] + ([v for v in ABLATIONS if v != "no mask" or CATEGORY_WEIGHTS[args.category].get("w_mask")]
-                           if args.ablations else [])
+    if args.ablations is not None:
+        chosen = args.ablations or list(ABLATIONS)
+        args.ablations = [v for v in ABLATIONS if v in chosen and (v != "no mask" or CATEGORY_WEIGHTS[args.category].get("w_mask"))]
+    variants = ["full"] + (args.ablations or [])
     ablation_seeds = args.ablation_seeds or args.seeds[:1]
     for seed in sorted(set(args.seeds) | (set(ablation_seeds) if args.ablations else set())):
         train = make_dataset(category, args.n_train, seed=1000 + seed, image_size=args.image_size, progress=False)
