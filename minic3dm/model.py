@@ -97,7 +97,9 @@ class C3DMConfig:
             embeddings do, so Phi need not first discover which part of S^2 goes where.
             Measured (face, seed 0, 1200 steps, C3DPO teacher D = 7, 200 held-out images):
             d_depth 0.366 -> 0.281 (template at the predicted R: 0.305), canonical-map error
-            27.7 -> 9.6 deg. Note that the synthetic categories are radial hulls over S^2
+            27.7 -> 9.6 deg; car (seed 0, 1500 steps, D = 3, w_R = w_emb_align = 10): d_depth
+            0.499 -> 0.474 (template at the predicted R: 0.366 / 0.391), kappa error 23.7 ->
+            21.5 deg. Note that the synthetic categories are radial hulls over S^2
             (``data_synth``), so their ground-truth kappa is the direction of the template
             point: this prior suits them more than it may suit real data; False gives App. A.
     """
