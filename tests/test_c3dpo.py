@@ -166,3 +166,47 @@ def test_mirror_start_recovers_the_handedness(monkeypatch):
                       progress=False)
         errors[mirror_start] = normalised_error(r.keypoints_3d, X, flip=False, scale_align=True).mean().item()
     assert errors[False] > 0.3 and errors[True] < 0.05
+
+
+def test_hidden_behind_picks_the_handedness_self_occlusion_shows(face, face_fit):
+    # Orthographic keypoints fit a shape and its mirror image equally well; the hidden keypoints
+    # (self-occluded) must lie behind the visible ones. With hidden_behind the fit is the
+    # ground truth's handedness (no depth flip forgiven); without, the same fit or its mirror.
+    # Measured: 0.033 without flip (mirrored: ~1.2). Threshold 0.06.
+    y, v, X = face
+    vis, hid = v[:200].float(), (~v[:200]).float()
+    both = hid.sum(1) > 0  # frames with hidden keypoints (all frames have visible ones)
+
+    def depth_gap(Y):  # mean depth of the hidden keypoints minus that of the visible ones
+        z = Y[..., 2]
+        return ((z * hid).sum(1) / hid.sum(1).clamp(min=1) - (z * vis).sum(1) / vis.sum(1))[both].mean()
+
+    assert both.sum() > 20
+    assert depth_gap(X[:200]) > 0.1  # the renderer's convention: hidden keypoints are farther
+    assert depth_gap(face_fit.keypoints_3d) > 0.1
+    assert normalised_error(face_fit.keypoints_3d, X[:200], v[:200], flip=False).mean().item() < 0.06
+    held_out = face_fit.predict(y[200:], v[200:])
+    assert held_out.reflected == face_fit.reflected
+    assert normalised_error(held_out.keypoints_3d, X[200:], v[200:], flip=False).mean().item() < 0.07
+    plain = fit_c3dpo(y[:200], v[:200], config=C3DPOConfig(**{**SMALL.__dict__, "hidden_behind": False}), seed=0,
+                      progress=False)
+    Z = torch.tensor([1.0, 1.0, -1.0])
+    expected = plain.keypoints_3d * Z if face_fit.reflected else plain.keypoints_3d
+    assert torch.allclose(face_fit.keypoints_3d, expected, atol=1e-4)
+
+
+def test_hidden_behind_mirrors_a_fit_that_started_mirrored(face, monkeypatch):
+    # Started from the mirror image of the rigid shape, the fit ends mirrored; hidden_behind
+    # then reflects basis and rotations, for the fit and for predict (Phi's rotations mirrored).
+    # Measured without flip: plain 0.60, hidden_behind 0.036 / held out 0.036. Thresholds 0.5 / 0.06 / 0.07.
+    import minic3dm.nrsfm.c3dpo as c3dpo
+    y, v, X = face
+    rigid = c3dpo._rigid_mean_shape
+    monkeypatch.setattr(c3dpo, "_rigid_mean_shape", lambda views: rigid(views) * torch.tensor([1.0, 1.0, -1.0]))
+    fits = {flag: fit_c3dpo(y[:200], v[:200], config=C3DPOConfig(**{**SMALL.__dict__, "hidden_behind": flag}),
+                            seed=0, progress=False) for flag in (False, True)}
+    error = lambda r, n: normalised_error(r.keypoints_3d, X[n], v[n], flip=False).mean().item()
+    assert not fits[False].reflected and error(fits[False], slice(0, 200)) > 0.5
+    assert fits[True].reflected and error(fits[True], slice(0, 200)) < 0.06
+    assert torch.linalg.det(fits[True].R).min() > 0.99
+    assert error(fits[True].predict(y[200:], v[200:]), slice(200, 240)) < 0.07
