@@ -23,6 +23,12 @@ projects onto the keypoints. Two stages:
    parameters then converge to the exact solution on noise-free data, in seconds (see
    ``benchmarks/RESULTS.md``, "NR-SFM"). ``n_refine_steps=0`` gives plain C3DPO.
 
+Handedness. A shape and its mirror image (depth negated) project alike under an orthographic
+camera and nearly alike under a weak perspective, and the rigid start fixes one of the two at
+random. Perspective fits therefore run from both (``C3DPOConfig.mirror_start``) and keep the lower
+loss; orthographic fits take the one in which the hidden keypoints lie behind the visible ones
+(``C3DPOConfig.hidden_behind``), because a keypoint is hidden by surface nearer the camera.
+
 Units. Orthographic: the keypoints may be in any image-plane units (pixels with ``K = f I``
 are canonical units times f); the 3D points come back in those units, ``y = (R X)_xy + t_xy``,
 with ``t_xy`` from centring and ``t_z = 0`` (depth is unobservable). Internally the keypoints
