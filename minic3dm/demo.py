@@ -27,7 +27,8 @@ What it does (each step shows a progress bar):
 
 Time: training takes ``--minutes`` (default 2.5) of wall clock; data, teacher, evaluation and
 figures take about 2.1 CPU-minutes more (measured: 6.4 min wall in all with 1 thread on a 2-core
-machine shared by other jobs, load average ~6; expect about 4-5 min on 2 idle cores).
+machine shared by other jobs, load average ~6; 3.6 min on 2 idle cores), plus about 0.6 min since
+the perspective teacher fits twice (``C3DPOConfig.mirror_start``).
 """
 from __future__ import annotations
 
