@@ -417,7 +417,8 @@ class C3DM(nn.Module):
 
     @classmethod
     def from_blob(cls, blob: dict) -> "C3DM":
-        """A model from ``{"config": dict, "state_dict": ...}`` (``save``'s format)."""
-        model = cls(C3DMConfig(**blob["config"]))
+        """A model from ``{"config": dict, "state_dict": ...}`` (``save``'s format). Files written
+        before ``C3DMConfig.sphere_residual`` existed were trained without it."""
+        model = cls(C3DMConfig(**{"sphere_residual": False, **blob["config"]}))
         model.load_state_dict(blob["state_dict"])
         return model

@@ -200,3 +200,12 @@ def test_bad_inputs_raise_named_errors(sphere_scene):
         model.full_shape(torch.zeros(2, 5), torch.eye(3).expand(2, 3, 3), torch.randn(10, 3))
     with pytest.raises(ValueError, match="image_size"):
         C3DMConfig(image_size=40)
+
+
+def test_files_from_before_sphere_residual_load_without_it():
+    model = tiny_model()
+    blob = {"config": dataclasses.asdict(model.config), "state_dict": model.state_dict()}
+    assert C3DM.from_blob(blob).config.sphere_residual is True  # the default, as saved
+    del blob["config"]["sphere_residual"]  # the format written before the field existed
+    old = C3DM.from_blob(blob)
+    assert old.config.sphere_residual is False and not old.B.sphere_residual
