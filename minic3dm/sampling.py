@@ -25,10 +25,13 @@ Pools. Training draws its batches from a ``TrainingPool``: samples (a sequence o
 dicts), their teacher targets ``alpha*``, ``R*`` and a ``BatchSampler`` over them. The pool is
 either the training set with the teacher's own fit, or (``fresh_pool``) samples newly rendered
 by a ``fresh_source`` with targets from ``teacher.lift`` (``teacher.predict`` on their keypoints).
+``FreshPools`` serves the numbered fresh pools of a run and renders the next one in a
+background thread while the current one trains (rendering and lifting took ~30% of a CPU step).
 """
 from __future__ import annotations
 
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Sequence
 
 import torch
@@ -278,3 +281,41 @@ def fresh_pool(source: Callable[[int, int], Sequence[dict]], n: int, seed: int, 
     lifted = lift(teacher, samples)
     alpha_star, R_star = lifted.alpha.detach().float().cpu(), lifted.R.detach().float().cpu()
     return TrainingPool(samples, alpha_star, R_star, seed=seed, **pool_options)
+
+
+class FreshPools:
+    """The fresh pools of one run, pool ``r`` seeded ``fresh_seed(run_seed, r)``, prefetched.
+
+    ``get(r)`` returns pool r and starts rendering pool r + 1 in a background thread, so that
+    on a multi-core CPU the renderer and ``teacher.predict`` run while the model trains.
+    A pool depends only on its seed, so prefetching changes no number (same seed, same run),
+    and a resumed run asks for its pool number like any other. ``close()`` waits for a
+    render still running and stops the thread.
+
+    Args:
+        source, n, teacher, camera, **pool_options: as ``fresh_pool``.
+        run_seed: the run's seed (``TrainConfig.seed``).
+    """
+
+    def __init__(self, source: Callable[[int, int], Sequence[dict]], n: int, run_seed: int, teacher, camera: str,
+                 **pool_options):
+        self._render = lambda r: fresh_pool(source, n, fresh_seed(run_seed, r), teacher, camera, **pool_options)
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fresh-pool")
+        self._next: tuple[int, Future] | None = None
+
+    def get(self, refresh: int) -> TrainingPool:
+        """Pool number ``refresh`` (>= 0); prefetches number ``refresh + 1``."""
+        if not (isinstance(refresh, int) and refresh >= 0):
+            raise ValueError(f"refresh must be an int >= 0, got {refresh!r}")
+        if self._next is not None and self._next[0] == refresh:
+            pool = self._next[1].result()  # re-raises an error of the background render
+        else:
+            if self._next is not None:
+                self._next[1].cancel()
+            pool = self._render(refresh)
+        self._next = (refresh + 1, self._executor.submit(self._render, refresh + 1))
+        return pool
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
+        self._next = None

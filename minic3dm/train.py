@@ -22,7 +22,8 @@ the data come from a renderer, pass ``fresh_source(n, seed) -> sequence of sampl
 ``fresh_pool`` newly rendered samples (seeded by the run seed and the refresh count), whose
 teacher targets come from ``teacher.predict`` on their keypoints; ``dataset`` is used only to
 check the format. ``minic3dm.sampling.synthetic_source`` builds such a source from a
-``data_synth`` category.
+``data_synth`` category. The next pool is rendered in a background thread while the current
+one trains (``sampling.FreshPools``); on a 2-core CPU that hides most of its cost.
 
 History. ``model.history`` is a list with one dict per step: the weighted value of each term
 (keys of ``losses.TERMS``) and ``"total"``. It is saved in checkpoints, not by ``model.save``.
@@ -47,7 +48,7 @@ from minic3dm.features import FilterBankFeatures, PhotometricFeatures
 from minic3dm.losses import (LossWeights, emb_align_loss, mask_loss, min_k_perceptual_loss, prior_loss,
                              ray_projection_loss, reprojection_loss, sample_sphere, texture_loss, total_loss)
 from minic3dm.model import C3DM, C3DMConfig, C3DMOutput, CameraSpec
-from minic3dm.sampling import TrainingPool, allowed_pairs, check_samples, collate, fresh_pool, fresh_seed
+from minic3dm.sampling import FreshPools, TrainingPool, allowed_pairs, check_samples, collate
 
 
 @dataclass
@@ -233,6 +234,7 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
     pool_options = dict(batch_size=config.batch_size, inverse_propensity=config.inverse_propensity,
                         bins=config.azimuth_bins)
     pool = None
+    pools = FreshPools(fresh_source, config.fresh_pool, config.seed, teacher, camera, **pool_options) if fresh else None
     if not fresh:
         pool = TrainingPool(dataset, alpha_star, R_star, seed=config.seed + 2, **pool_options)
         if config.weights.w_percep and len(set(pool.ids.tolist())) < 2:
@@ -245,8 +247,7 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
         sphere_generator.set_state(state["sphere_generator"])
         step, refresh, model.history = state["step"], state["refresh"], state["history"]
         if fresh and refresh >= 0:
-            pool = fresh_pool(fresh_source, config.fresh_pool, fresh_seed(config.seed, refresh), teacher, camera,
-                              **pool_options)
+            pool = pools.get(refresh)
         pool.sampler.load_state_dict(state["sampler"])
 
     def checkpoint():
@@ -267,32 +268,35 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
     start_time = time.monotonic()
     bar = tqdm(total=config.max_steps, initial=step, disable=not config.progress, desc="C3DM")
     model.train()
-    while config.max_steps is None or step < config.max_steps:
-        if config.max_minutes is not None and time.monotonic() - start_time > 60 * config.max_minutes:
-            break
-        if fresh and step // config.fresh_every != refresh:
-            refresh = step // config.fresh_every
-            pool = fresh_pool(fresh_source, config.fresh_pool, fresh_seed(config.seed, refresh), teacher, camera,
-                              **pool_options)
-        if config.lr_schedule == "cosine":
-            for group in optimiser.param_groups:
-                group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * progress()))
-        idx = pool.sampler.sample()
-        batch = collate(pool.samples, idx, device)
-        out = model(batch["image"], batch["mask"], CameraSpec(camera, batch["intrinsics"]))
-        terms = loss_terms(model, out, batch, pool.alpha_star[idx].to(device), pool.R_star[idx].to(device),
-                           basis_star, config.weights, extractor, allowed_pairs(pool.ids[idx]).to(device),
-                           sphere_generator)
-        total, logged = total_loss(terms, config.weights, camera)
-        optimiser.zero_grad(set_to_none=True)
-        total.backward()
-        optimiser.step()
-        step += 1
-        model.history.append({**logged, "total": float(total.detach())})
-        bar.update(1)
-        bar.set_postfix(loss=f"{model.history[-1]['total']:.4f}")
-        if step % config.checkpoint_every == 0:
-            checkpoint()
+    try:
+        while config.max_steps is None or step < config.max_steps:
+            if config.max_minutes is not None and time.monotonic() - start_time > 60 * config.max_minutes:
+                break
+            if fresh and step // config.fresh_every != refresh:
+                refresh = step // config.fresh_every
+                pool = pools.get(refresh)
+            if config.lr_schedule == "cosine":
+                for group in optimiser.param_groups:
+                    group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * progress()))
+            idx = pool.sampler.sample()
+            batch = collate(pool.samples, idx, device)
+            out = model(batch["image"], batch["mask"], CameraSpec(camera, batch["intrinsics"]))
+            terms = loss_terms(model, out, batch, pool.alpha_star[idx].to(device), pool.R_star[idx].to(device),
+                               basis_star, config.weights, extractor, allowed_pairs(pool.ids[idx]).to(device),
+                               sphere_generator)
+            total, logged = total_loss(terms, config.weights, camera)
+            optimiser.zero_grad(set_to_none=True)
+            total.backward()
+            optimiser.step()
+            step += 1
+            model.history.append({**logged, "total": float(total.detach())})
+            bar.update(1)
+            bar.set_postfix(loss=f"{model.history[-1]['total']:.4f}")
+            if step % config.checkpoint_every == 0:
+                checkpoint()
+    finally:
+        if pools is not None:
+            pools.close()
     bar.close()
     checkpoint()
     return model

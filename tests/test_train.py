@@ -11,8 +11,8 @@ from data_synth import get_category, make_dataset, view_rotation
 from minic3dm.losses import LossWeights
 from minic3dm.model import C3DMConfig
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo
-from minic3dm.sampling import (BatchSampler, allowed_pairs, azimuths, check_samples, inverse_propensity_weights,
-                               synthetic_source, up_axis)
+from minic3dm.sampling import (BatchSampler, FreshPools, allowed_pairs, azimuths, check_samples, fresh_pool,
+                               fresh_seed, inverse_propensity_weights, synthetic_source, up_axis)
 from minic3dm.train import TrainConfig, train_c3dm
 
 TINY = dict(widths=(8, 16, 16, 16), fused_channels=8, head_hidden=16, mlp_hidden=16, D_beta=4)
@@ -181,3 +181,35 @@ def test_batches_pair_different_instances():
     allowed = allowed_pairs(ids[crowded])
     same = ids[crowded][:, None] == ids[crowded][None, :]
     assert torch.equal(allowed, ~same) and not allowed.diagonal().any()
+
+
+def test_prefetched_fresh_pools_equal_the_pools_rendered_in_place(car):
+    """FreshPools renders pool r + 1 in the background: the pools must be those of fresh_pool."""
+    source = synthetic_source(car.category, image_size=32)
+    lifter = SimpleNamespace(predict=lambda kp, vis, intrinsics=None: SimpleNamespace(
+        alpha=kp.flatten(1)[:, :2], R=torch.eye(3).expand(len(kp), 3, 3)))  # a stand-in teacher.predict
+    pools = FreshPools(source, 5, 3, lifter, "perspective", batch_size=2)
+    try:
+        got = [(r, pools.get(r)) for r in (0, 1, 3)]  # 1 was prefetched, 3 was not (a jump, as on resume)
+    finally:
+        pools.close()
+    for r, pool in got:
+        expected = fresh_pool(source, 5, fresh_seed(3, r), lifter, "perspective", batch_size=2)
+        assert torch.equal(pool.alpha_star, expected.alpha_star)
+        assert all(torch.equal(a["image"], b["image"]) for a, b in zip(pool.samples, expected.samples))
+    assert not torch.equal(got[0][1].alpha_star, got[1][1].alpha_star)
+
+    def first_only(n, seed):  # a renderer that fails after the first pool
+        if seed != fresh_seed(3, 0):
+            raise RuntimeError(f"render {seed} failed")
+        return source(n, seed)
+
+    failing = FreshPools(first_only, 5, 3, lifter, "perspective", batch_size=2)
+    try:
+        failing.get(0)
+        with pytest.raises(RuntimeError, match=f"render {fresh_seed(3, 1)} failed"):  # raised in the background
+            failing.get(1)
+        with pytest.raises(ValueError, match="refresh must be an int >= 0"):
+            failing.get(-1)
+    finally:
+        failing.close()
