@@ -26,7 +26,8 @@ dicts), their teacher targets ``alpha*``, ``R*`` and a ``BatchSampler`` over the
 either the training set with the teacher's own fit, or (``fresh_pool``) samples newly rendered
 by a ``fresh_source`` with targets from ``teacher.lift`` (``teacher.predict`` on their keypoints).
 ``FreshPools`` serves the numbered fresh pools of a run and renders the next one in a
-background thread while the current one trains (rendering and lifting took ~30% of a CPU step).
+background thread while the current one trains (rendering and lifting took ~25% of a
+1-thread step).
 """
 from __future__ import annotations
 
