@@ -290,8 +290,7 @@ class FreshPools:
     ``get(r)`` returns pool r and starts rendering pool r + 1 in a background thread, so that
     on a multi-core CPU the renderer and ``teacher.predict`` run while the model trains.
     A pool depends only on its seed, so prefetching changes no number (same seed, same run),
-    and a resumed run asks for its pool number like any other. ``close()`` waits for a
-    render still running and stops the thread.
+    and a resumed run asks for its pool number like any other.
 
     Args:
         source, n, teacher, camera, **pool_options: as ``fresh_pool``.
@@ -300,13 +299,19 @@ class FreshPools:
 
     def __init__(self, source: Callable[[int, int], Sequence[dict]], n: int, run_seed: int, teacher, camera: str,
                  **pool_options):
-        self._render = lambda r: fresh_pool(source, n, fresh_seed(run_seed, r), teacher, camera, **pool_options)
+        self.source, self.n, self.run_seed, self.teacher, self.camera = source, n, run_seed, teacher, camera
+        self.pool_options = pool_options
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fresh-pool")
         self._next: tuple[int, Future] | None = None
 
-    def get(self, refresh: int) -> TrainingPool:
-        """Pool number ``refresh`` (>= 0); prefetches number ``refresh + 1``."""
-        if not (isinstance(refresh, int) and refresh >= 0):
+    def _render(self, refresh: int) -> TrainingPool:
+        return fresh_pool(self.source, self.n, fresh_seed(self.run_seed, refresh), self.teacher, self.camera,
+                          **self.pool_options)
+
+    def get(self, refresh: int, prefetch: bool = True) -> TrainingPool:
+        """Pool number ``refresh`` (>= 0); with ``prefetch``, starts rendering ``refresh + 1``
+        (pass False for the last pool of a run, so that nothing is rendered in vain)."""
+        if isinstance(refresh, bool) or not (isinstance(refresh, int) and refresh >= 0):
             raise ValueError(f"refresh must be an int >= 0, got {refresh!r}")
         if self._next is not None and self._next[0] == refresh:
             pool = self._next[1].result()  # re-raises an error of the background render
@@ -314,9 +319,10 @@ class FreshPools:
             if self._next is not None:
                 self._next[1].cancel()
             pool = self._render(refresh)
-        self._next = (refresh + 1, self._executor.submit(self._render, refresh + 1))
+        self._next = (refresh + 1, self._executor.submit(self._render, refresh + 1)) if prefetch else None
         return pool
 
     def close(self) -> None:
+        """Waits for a render still running (drops one not started) and stops the thread."""
         self._executor.shutdown(wait=True, cancel_futures=True)
         self._next = None

@@ -233,22 +233,17 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
 
     pool_options = dict(batch_size=config.batch_size, inverse_propensity=config.inverse_propensity,
                         bins=config.azimuth_bins)
-    pool = None
-    pools = FreshPools(fresh_source, config.fresh_pool, config.seed, teacher, camera, **pool_options) if fresh else None
-    if not fresh:
+    pool, pools = None, None
+    if fresh:
+        pools = FreshPools(fresh_source, config.fresh_pool, config.seed, teacher, camera, **pool_options)
+    else:
         pool = TrainingPool(dataset, alpha_star, R_star, seed=config.seed + 2, **pool_options)
         if config.weights.w_percep and len(set(pool.ids.tolist())) < 2:
             raise ValueError("dataset must hold at least two instances for the min-k perceptual loss")
 
-    if config.checkpoint_path and os.path.exists(config.checkpoint_path):
-        state = load_checkpoint(config.checkpoint_path)
-        model.load_state_dict(state["model"]["state_dict"])
-        optimiser.load_state_dict(state["optimiser"])
-        sphere_generator.set_state(state["sphere_generator"])
-        step, refresh, model.history = state["step"], state["refresh"], state["history"]
-        if fresh and refresh >= 0:
-            pool = pools.get(refresh)
-        pool.sampler.load_state_dict(state["sampler"])
+    def more_pools(refresh: int) -> bool:
+        """Whether a pool after number ``refresh`` can still be needed (worth prefetching)."""
+        return config.max_steps is None or (refresh + 1) * config.fresh_every < config.max_steps
 
     def checkpoint():
         if config.checkpoint_path:
@@ -265,16 +260,26 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
             done = max(done, (time.monotonic() - start_time) / (60 * config.max_minutes))
         return min(done, 1.0)
 
-    start_time = time.monotonic()
-    bar = tqdm(total=config.max_steps, initial=step, disable=not config.progress, desc="C3DM")
-    model.train()
     try:
+        if config.checkpoint_path and os.path.exists(config.checkpoint_path):
+            state = load_checkpoint(config.checkpoint_path)
+            model.load_state_dict(state["model"]["state_dict"])
+            optimiser.load_state_dict(state["optimiser"])
+            sphere_generator.set_state(state["sphere_generator"])
+            step, refresh, model.history = state["step"], state["refresh"], state["history"]
+            if fresh and refresh >= 0:
+                pool = pools.get(refresh, prefetch=more_pools(refresh))
+            pool.sampler.load_state_dict(state["sampler"])
+
+        start_time = time.monotonic()
+        bar = tqdm(total=config.max_steps, initial=step, disable=not config.progress, desc="C3DM")
+        model.train()
         while config.max_steps is None or step < config.max_steps:
             if config.max_minutes is not None and time.monotonic() - start_time > 60 * config.max_minutes:
                 break
             if fresh and step // config.fresh_every != refresh:
                 refresh = step // config.fresh_every
-                pool = pools.get(refresh)
+                pool = pools.get(refresh, prefetch=more_pools(refresh))
             if config.lr_schedule == "cosine":
                 for group in optimiser.param_groups:
                     group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * progress()))

@@ -1,6 +1,7 @@
 """Tests of minic3dm.train and minic3dm.sampling: the loop learns, is seeded and resumes exactly,
 rejects bad data, and builds batches as App. A says (inverse propensity, other instances)."""
 import math
+import threading
 from types import SimpleNamespace
 
 import numpy as np
@@ -185,29 +186,40 @@ def test_batches_pair_different_instances():
 
 def test_prefetched_fresh_pools_equal_the_pools_rendered_in_place(car):
     """FreshPools renders pool r + 1 in the background: the pools must be those of fresh_pool."""
-    source = synthetic_source(car.category, image_size=32)
+    rendered = {}  # seed -> name of the thread that rendered it
+    synthetic = synthetic_source(car.category, image_size=32)
+
+    def source(n, seed):
+        rendered[seed] = threading.current_thread().name
+        return synthetic(n, seed)
+
     lifter = SimpleNamespace(predict=lambda kp, vis, intrinsics=None: SimpleNamespace(
         alpha=kp.flatten(1)[:, :2], R=torch.eye(3).expand(len(kp), 3, 3)))  # a stand-in teacher.predict
     pools = FreshPools(source, 5, 3, lifter, "perspective", batch_size=2)
     try:
-        got = [(r, pools.get(r)) for r in (0, 1, 3)]  # 1 was prefetched, 3 was not (a jump, as on resume)
+        got = [(r, pools.get(r)) for r in (0, 1)] + [(3, pools.get(3, prefetch=False))]  # 3: a jump, as on resume
     finally:
         pools.close()
+    assert not any(t.name.startswith("fresh-pool") for t in threading.enumerate())
+    main = threading.current_thread().name
+    # pool 2 was prefetched and then dropped by the jump: rendered or cancelled, either is right
+    assert [rendered.get(fresh_seed(3, r)) for r in (0, 1, 3, 4)] == [main, "fresh-pool_0", main, None]
     for r, pool in got:
-        expected = fresh_pool(source, 5, fresh_seed(3, r), lifter, "perspective", batch_size=2)
+        expected = fresh_pool(synthetic, 5, fresh_seed(3, r), lifter, "perspective", batch_size=2)
+        assert len(pool.samples) == len(expected.samples) == 5
         assert torch.equal(pool.alpha_star, expected.alpha_star)
         assert all(torch.equal(a["image"], b["image"]) for a, b in zip(pool.samples, expected.samples))
     assert not torch.equal(got[0][1].alpha_star, got[1][1].alpha_star)
 
     def first_only(n, seed):  # a renderer that fails after the first pool
         if seed != fresh_seed(3, 0):
-            raise RuntimeError(f"render {seed} failed")
-        return source(n, seed)
+            raise RuntimeError(f"render {seed} failed in {threading.current_thread().name}")
+        return synthetic(n, seed)
 
     failing = FreshPools(first_only, 5, 3, lifter, "perspective", batch_size=2)
     try:
         failing.get(0)
-        with pytest.raises(RuntimeError, match=f"render {fresh_seed(3, 1)} failed"):  # raised in the background
+        with pytest.raises(RuntimeError, match=f"render {fresh_seed(3, 1)} failed in fresh-pool"):
             failing.get(1)
         with pytest.raises(ValueError, match="refresh must be an int >= 0"):
             failing.get(-1)
