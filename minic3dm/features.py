@@ -31,7 +31,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 LUMINANCE = (0.299, 0.587, 0.114)
@@ -52,6 +51,19 @@ def gaussian_kernel(sigma: float) -> torch.Tensor:
     x = torch.arange(-r, r + 1, dtype=torch.float64)
     g = torch.exp(-0.5 * (x / sigma) ** 2)
     return (g / g.sum()).float()
+
+
+def blur_matrix(g: torch.Tensor, n: int) -> torch.Tensor:
+    """The (n, n) matrix of a 1D convolution with kernel g (2r+1,) and replicate padding.
+
+    Row i holds the weights that output sample i gives to the n input samples: tap
+    ``g[r + d]`` goes to input ``clamp(i + d, 0, n - 1)``, so taps past a border pile up on
+    the border sample, which is what replicate padding does.
+    """
+    r = g.numel() // 2
+    taps = torch.arange(-r, r + 1, device=g.device)
+    columns = (torch.arange(n, device=g.device)[:, None] + taps[None]).clamp(0, n - 1)  # (n, 2r+1)
+    return g.new_zeros(n, n).scatter_add_(1, columns, g.expand(n, -1))
 
 
 class FilterBankFeatures(nn.Module):
@@ -79,12 +91,15 @@ class FilterBankFeatures(nn.Module):
 
     @staticmethod
     def blur(images: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        """Separable Gaussian blur of each channel, replicate padding: (B, C, H, W) -> same."""
-        C, r = images.shape[1], g.numel() // 2
+        """Separable Gaussian blur of each channel, replicate padding: (B, C, H, W) -> same.
+
+        Computed as ``G_H @ images @ G_W^T`` with ``G_n = blur_matrix(g, n)``: the same numbers
+        as padding and convolving, 20-30x faster on the CPU (forward and backward) for these
+        small images and wide kernels, where a depthwise convolution spends its time in overhead.
+        """
+        H, W = images.shape[-2:]
         g = g.to(images.dtype)
-        h = F.pad(images, (r, r, r, r), mode="replicate")
-        h = F.conv2d(h, g.view(1, 1, 1, -1).expand(C, 1, 1, -1), groups=C)
-        return F.conv2d(h, g.view(1, 1, -1, 1).expand(C, 1, -1, 1), groups=C)
+        return blur_matrix(g, H) @ images @ blur_matrix(g, W).T
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         _check_images(images, 3)

@@ -93,7 +93,10 @@ class Backbone(nn.Module):
         fused = 0
         for stage, lateral in zip(self.stages, self.lateral):
             h = stage(h)
-            fused = fused + F.interpolate(lateral(h), size=size, mode="bilinear", align_corners=False)
+            branch = lateral(h)
+            if branch.shape[-2:] != size:  # the first stage is at H/2 already (bilinear would be the identity)
+                branch = F.interpolate(branch, size=size, mode="bilinear", align_corners=False)
+            fused = fused + branch
         return fused, h.mean(dim=(2, 3))
 
 

@@ -192,6 +192,23 @@ def test_filter_bank_ignores_brightness_offsets_and_flat_regions():
     assert ((f2 - f1).abs().max() / f1.abs().max()) < 0.3
 
 
+def test_blur_equals_the_padded_convolution():
+    """The matrix blur against its definition: a sum over the kernel's taps of the image shifted
+    with replicate padding (indices clamped to the border), on kernels wider than the image too."""
+    g = torch.Generator().manual_seed(0)
+    for sigma, (H, W) in ((0.5, (8, 8)), (3.0, (20, 12)), (8.0, (10, 30))):
+        x = torch.rand(2, 3, H, W, generator=g, dtype=torch.float64)
+        kernel = gaussian_kernel(sigma).double()
+        r = kernel.numel() // 2
+        expected = torch.zeros_like(x)
+        for a in range(-r, r + 1):
+            rows = (torch.arange(H) + a).clamp(0, H - 1)
+            for b in range(-r, r + 1):
+                cols = (torch.arange(W) + b).clamp(0, W - 1)
+                expected += kernel[r + a] * kernel[r + b] * x[:, :, rows][..., cols]
+        assert torch.allclose(FilterBankFeatures.blur(x, kernel), expected, atol=1e-12), (sigma, H, W)
+
+
 def gaussian_blur(images, sigma):
     return FilterBankFeatures.blur(images, gaussian_kernel(sigma))
 

@@ -9,12 +9,13 @@ import pytest
 import torch
 
 from data_synth import get_category, make_dataset, view_rotation
-from minic3dm.losses import LossWeights
-from minic3dm.model import C3DMConfig
+from minic3dm.features import FilterBankFeatures
+from minic3dm.losses import LossWeights, texture_loss
+from minic3dm.model import C3DMConfig, CameraSpec
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo
-from minic3dm.sampling import (BatchSampler, FreshPools, allowed_pairs, azimuths, check_samples, fresh_pool,
+from minic3dm.sampling import (BatchSampler, FreshPools, allowed_pairs, azimuths, check_samples, collate, fresh_pool,
                                fresh_seed, inverse_propensity_weights, synthetic_source, up_axis)
-from minic3dm.train import TrainConfig, train_c3dm
+from minic3dm.train import TrainConfig, loss_terms, train_c3dm
 
 TINY = dict(widths=(8, 16, 16, 16), fused_channels=8, head_hidden=16, mlp_hidden=16, D_beta=4)
 
@@ -69,6 +70,29 @@ def test_trained_tiny_model_reconstructs_with_documented_shapes(trained, car):
         value = getattr(out, name)
         assert tuple(value.shape) == shape, name
         assert torch.isfinite(value).all(), name
+
+
+def test_texture_loss_on_the_first_tex_images_of_the_batch(trained, car):
+    """L_tex with ``tex_images = n`` is the texture loss of the first n images alone, and differs
+    from the loss over the whole batch (so the subset is really taken)."""
+    batch = collate(car.data, torch.arange(4), torch.device("cpu"))
+    out = trained(batch["image"], batch["mask"], CameraSpec("perspective", batch["intrinsics"]))
+    extractor = FilterBankFeatures()
+    only_tex = dict(w_pr=0.0, w_repro=0.0, w_percep=0.0, w_emb_align=0.0, w_mask=0.0)
+
+    def tex(n):
+        weights = LossWeights(**only_tex, tex_images=n)
+        return loss_terms(trained, out, batch, None, None, None, weights, extractor, None, None)["tex"]
+
+    def direct(n):
+        net = lambda kappa, beta: trained.C(kappa, beta)
+        return texture_loss(net, out.kappa[:n], out.beta[:n], batch["image"][:n], batch["mask"][:n], extractor)
+
+    assert torch.allclose(tex(2), direct(2), atol=1e-6)
+    assert torch.allclose(tex(None), direct(4), atol=1e-6)
+    assert not torch.allclose(tex(2), tex(None), atol=1e-4)
+    with pytest.raises(ValueError, match="tex_images"):
+        LossWeights(tex_images=0)
 
 
 def test_same_seed_same_numbers_and_resume_continues_exactly(car, tmp_path):

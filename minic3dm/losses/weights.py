@@ -47,6 +47,10 @@ class LossWeights:
         percep_pixels: mask pixels sampled per reference image for the min-k loss
             (``min_k_perceptual_loss``'s ``n_pixels``; None: all). Ours: 256, an unbiased
             estimate of the paper's mean over the mask at a fraction of the cost.
+        tex_images: images of each batch that L_tex is computed on, the first ones (None:
+            all). Ours: 4 of 10. The batch is a random draw, so this is an unbiased estimate of
+            the batch mean; L_tex trains only C and beta (no gradient into kappa), and on a
+            CPU it was a quarter of a training step with all ten images.
         mask_radius: relaxation band of the mask loss, pixels (``relaxed_mask``). Ours: 2.
         mask_samples: sphere samples of Eq. (9). Paper: 1000.
     """
@@ -68,6 +72,7 @@ class LossWeights:
     eps_photo: float = 0.1
     k: int = 6
     percep_pixels: int | None = 256
+    tex_images: int | None = 4
     mask_radius: int = 2
     mask_samples: int = 1000
 
@@ -84,6 +89,8 @@ class LossWeights:
             raise ValueError(f"k must be an int >= 1, got {self.k!r}")
         if self.percep_pixels is not None and not (isinstance(self.percep_pixels, int) and self.percep_pixels >= 1):
             raise ValueError(f"percep_pixels must be None or an int >= 1, got {self.percep_pixels!r}")
+        if self.tex_images is not None and not (isinstance(self.tex_images, int) and self.tex_images >= 1):
+            raise ValueError(f"tex_images must be None or an int >= 1, got {self.tex_images!r}")
 
     def term_weights(self, camera_model: str) -> dict[str, float]:
         """The weight of each term of Eq. (19) for this camera, keyed by ``TERMS``."""
