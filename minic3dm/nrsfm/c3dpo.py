@@ -212,7 +212,7 @@ def fit_c3dpo(keypoints: torch.Tensor, visibility: torch.Tensor | None = None, c
     rigid = _rigid_mean_shape(views)
     starts = [rigid]
     if views.perspective and config.mirror_start:
-        starts.append(rigid * torch.tensor([1.0, 1.0, -1.0], dtype=rigid.dtype, device=rigid.device))
+        starts.append(_mirror_depth(rigid))
     fits = [_fit_from(start, views, config, device, progress) for start in starts]
     return min(fits, key=_final_loss)
 
@@ -240,17 +240,22 @@ def _fit_from(mean_shape: torch.Tensor, views: "_Views", config: C3DPOConfig, de
     reflected = not views.perspective and config.hidden_behind and _hidden_in_front(model, views, alpha, R)
     if reflected:
         with torch.no_grad():
-            model.basis.mean[:, 2].neg_()
-            model.basis.modes[..., 2].neg_()
+            model.basis.mean.copy_(_mirror_depth(model.basis.mean))
+            model.basis.modes.copy_(_mirror_depth(model.basis.modes))
         R = _mirror_rotations(R)
     return _assemble(model, views, alpha, R, history, config, reflected)
 
 
+def _mirror_depth(X: torch.Tensor) -> torch.Tensor:
+    """``Z X`` with ``Z = diag(1, 1, -1)`` for points X (..., 3): the mirror image, depth negated."""
+    return X * torch.tensor([1.0, 1.0, -1.0], dtype=X.dtype, device=X.device)
+
+
 def _mirror_rotations(R: torch.Tensor) -> torch.Tensor:
-    """``Z R Z`` with ``Z = diag(1, 1, -1)``, for R (..., 3, 3): the rotation that shows the
-    mirrored shape ``Z X`` as the mirror image ``Z (R X)`` of the original view."""
+    """``Z R Z`` for R (..., 3, 3): the rotation that shows the mirrored shape ``Z X`` as the
+    mirror image ``Z (R X)`` of the original view (``_mirror_depth``)."""
     Z = torch.tensor([1.0, 1.0, -1.0], dtype=R.dtype, device=R.device)
-    return R * Z[:, None] * Z
+    return R * Z[:, None] * Z  # row i and column j scaled by Z_i Z_j
 
 
 @torch.no_grad()
