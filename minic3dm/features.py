@@ -60,6 +60,11 @@ def blur_matrix(g: torch.Tensor, n: int) -> torch.Tensor:
     ``g[r + d]`` goes to input ``clamp(i + d, 0, n - 1)``, so taps past a border pile up on
     the border sample, which is what replicate padding does.
     """
+    if not isinstance(g, torch.Tensor) or g.dim() != 1 or g.numel() % 2 == 0:
+        got = tuple(g.shape) if isinstance(g, torch.Tensor) else type(g).__name__
+        raise ValueError(f"g must be a 1D kernel of odd length 2r+1, got {got}")
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n must be an int >= 1, got {n!r}")
     r = g.numel() // 2
     taps = torch.arange(-r, r + 1, device=g.device)
     columns = (torch.arange(n, device=g.device)[:, None] + taps[None]).clamp(0, n - 1)  # (n, 2r+1)

@@ -166,10 +166,12 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
         kappa_s = sample_sphere(weights.mask_samples, generator).to(images.device)
         terms["mask"] = mask_loss(model.B(kappa_s), out.alpha, out.R, out.t, masks, K, cam, weights.mask_radius)
     if w["tex"]:
-        n = slice(weights.tex_images)  # the first tex_images of the (random) batch
-        texture_net = lambda kappa, beta: model.C(kappa, beta, support=out.mask[n])  # texture_loss reads the mask only
-        terms["tex"] = texture_loss(texture_net, out.kappa[n], out.beta[n], images[n], masks[n], extractor,
-                                    weights.w_tex_photo, weights.w_tex_percep, weights.eps_photo, weights.eps_percep)
+        first = slice(weights.tex_images)  # the batch's first tex_images draws
+        support = out.mask[first]  # C runs on the mask pixels only: texture_loss reads nothing else
+        texture_net = lambda kappa, beta: model.C(kappa, beta, support=support)
+        terms["tex"] = texture_loss(texture_net, out.kappa[first], out.beta[first], images[first], masks[first],
+                                    extractor, weights.w_tex_photo, weights.w_tex_percep, weights.eps_photo,
+                                    weights.eps_percep)
     return terms
 
 

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from minic3dm.features import FilterBankFeatures, PhotometricFeatures, gaussian_kernel
+from minic3dm.features import FilterBankFeatures, PhotometricFeatures, blur_matrix, gaussian_kernel
 from minic3dm.geometry import pseudo_huber
 from minic3dm.nets import (Backbone, BasisMLP, CanonicalMapHead, GlobalHeads, TextureMLP, deform,
                            l2_normalise)
@@ -207,6 +207,8 @@ def test_blur_equals_the_padded_convolution():
                 cols = (torch.arange(W) + b).clamp(0, W - 1)
                 expected += kernel[r + a] * kernel[r + b] * x[:, :, rows][..., cols]
         assert torch.allclose(FilterBankFeatures.blur(x, kernel), expected, atol=1e-12), (sigma, H, W)
+    with pytest.raises(ValueError, match="odd length"):
+        blur_matrix(torch.ones(4) / 4, 8)
 
 
 def gaussian_blur(images, sigma):

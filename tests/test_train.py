@@ -90,9 +90,11 @@ def test_texture_loss_on_the_first_tex_images_of_the_batch(trained, car):
 
     assert torch.allclose(tex(2), direct(2), atol=1e-6)
     assert torch.allclose(tex(None), direct(4), atol=1e-6)
+    assert torch.allclose(tex(10), tex(None), atol=1e-6)  # more than the batch: all of it
     assert not torch.allclose(tex(2), tex(None), atol=1e-4)
-    with pytest.raises(ValueError, match="tex_images"):
-        LossWeights(tex_images=0)
+    for bad in (0, 2.5):
+        with pytest.raises(ValueError, match="tex_images"):
+            LossWeights(tex_images=bad)
 
 
 def test_same_seed_same_numbers_and_resume_continues_exactly(car, tmp_path):

@@ -47,10 +47,12 @@ class LossWeights:
         percep_pixels: mask pixels sampled per reference image for the min-k loss
             (``min_k_perceptual_loss``'s ``n_pixels``; None: all). Ours: 256, an unbiased
             estimate of the paper's mean over the mask at a fraction of the cost.
-        tex_images: images of each batch that L_tex is computed on, the first ones (None:
-            all). Ours: 4 of 10. The batch is a random draw, so this is an unbiased estimate of
-            the batch mean; L_tex trains only C and beta (no gradient into kappa), and on a
-            CPU it was a quarter of a training step with all ten images.
+        tex_images: images of each batch that L_tex is computed on, the first ones (None or
+            more than the batch: all). Ours: 4 of 10. They are the sampler's first draws: a
+            random subset of the batch, though under inverse propensity weighted more towards
+            rare viewpoints than the batch as a whole. L_tex trains C and, through beta, the
+            heads and trunk (no gradient into kappa); with all ten images it was a quarter of
+            a training step on the CPU.
         mask_radius: relaxation band of the mask loss, pixels (``relaxed_mask``). Ours: 2.
         mask_samples: sphere samples of Eq. (9). Paper: 1000.
     """
