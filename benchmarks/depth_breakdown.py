@@ -1,0 +1,164 @@
+"""Where a trained C3DM's depth error comes from (issue 4 diagnostics): surface, map, or resolution.
+
+The model's depth at pixel y is the z of ``R B(Phi(y)) [1; alpha] + t`` (Eqs. 1-2). Its error
+against the ground truth can come from the learned surface ``B(S^2)``, from the canonical map
+``Phi`` that picks a point of that surface for each pixel, from the pose, or from the H/2 map
+resolution. The rows below replace parts of the prediction by known ones and report
+``d_depth`` (relative, paper protocol; ``flip`` for orthographic categories) on the
+benchmark's held-out images. The pose is not separated here (that needs the rotation head
+replaced by the true rotation during training).
+
+- ``model``: the prediction itself (as ``bench_c3dm.py``).
+- ``own surface @ pred pose``: the learned shape with the predicted alpha,
+  ``B(kappa_v) [1; alpha]`` at the sphere mesh's vertices, rasterised with the predicted R, t
+  (the nearest surface at each pixel, no Phi). It covers all of S^2, including embeddings that
+  Phi never uses and no loss constrains, so a stray part of B(S^2) can hide the rest.
+- ``template @ pred pose``: the ground-truth template rendered the same way (the issue's
+  baseline): what a perfect mean surface would score under the predicted pose.
+- ``GT shape @ pred kappa, GT pose``: the ground-truth instance evaluated at the predicted
+  canonical map, moved into the ground-truth frame by the best orthogonal alignment (that of
+  ``canonical_map_error``), posed by the ground-truth R: how far Phi is from the true
+  parametrisation of the sphere. A map that is consistent with its own B but bent relative to
+  the true one scores badly here, so this can exceed ``model``.
+- ``GT shape @ GT kappa, GT pose``: the same with the true map, a check; not 0 because the
+  renderer draws flat triangles while this evaluates the smooth surface (~0.01-0.02 on cars).
+- ``GT depth at map resolution``: the ground-truth depth averaged onto the H/2 map pixels and
+  read back as ``upsample_maps`` reads the model's: a reference for what H/2 maps cost.
+
+The two ``GT shape`` rows need the instance surface at any kappa, ``X0 + sum_d alpha_d D_d``,
+which ignores articulated parts: they are left out for categories with parts (the face's jaw).
+
+Run: ``python benchmarks/depth_breakdown.py --category car --steps 1500 --seed 0`` (trains one
+model at fixed steps with the benchmark's settings, fresh pools, 1 thread; ~5 min on this CPU),
+or ``--model PATH`` to read a model written by ``C3DM.save``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
+
+import bench_c3dm  # noqa: E402  (same folder)
+from data_synth import get_category, make_dataset  # noqa: E402
+from data_synth.raster import rasterize  # noqa: E402
+from minic3dm.evaluate import (c3dm_predictions, d_depth, fill_missing, fit_kappa_alignment,  # noqa: E402
+                               mean_shape_depth, teacher_frame)
+from minic3dm.losses import LossWeights  # noqa: E402
+from minic3dm.model import C3DM  # noqa: E402
+from minic3dm.nets import deform  # noqa: E402
+from minic3dm.sampling import synthetic_source  # noqa: E402
+from minic3dm.teacher import fit_teacher, teacher_basis  # noqa: E402
+from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
+
+
+def gt_shape_at(category, kappa: torch.Tensor, alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, 3, H, W) object-frame points ``X0(k) + sum_d alpha_d D_d(k)`` at the mask pixels (0 elsewhere).
+
+    Args:
+        category: a ``data_synth`` category without articulated parts.
+        kappa: (B, 3, H, W) directions in the ground-truth canonical frame; alpha: (B, D_gt);
+        mask: (B, 1, H, W) bool.
+    """
+    k = F.normalize(kappa, dim=1, eps=1e-8).permute(0, 2, 3, 1)  # (B, H, W, 3)
+    inside = mask[:, 0]
+    k_in = k[inside]  # (P, 3)
+    a_in = alpha.double()[:, None, None, :].expand(*k.shape[:3], -1)[inside]  # (P, D_gt)
+    X_in = category.X0(k_in) + torch.einsum("pd,pdc->pc", a_in, category.D(k_in))
+    X = torch.zeros(k.shape)
+    X[inside] = X_in.float()
+    return X.permute(0, 3, 1, 2)
+
+
+def depth_along(X: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W) camera-frame z of ``R X`` (t only shifts it, which ``d_depth`` ignores)."""
+    return torch.einsum("bj,bjhw->bhw", R[:, 2], X)[:, None]
+
+
+def map_resolution_depth(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Ground-truth depth averaged over the mask part of each H/2 map pixel, read back at H x W
+    the way ``minic3dm.model.upsample_maps`` reads the model's maps."""
+    m = mask.float()
+    cover = F.avg_pool2d(m, 2)
+    coarse = F.avg_pool2d(depth * m, 2) / cover.clamp(min=1e-6)
+    coarse_mask = (cover >= 0.5).float()  # losses.resize_mask's rule
+    up = lambda v: F.interpolate(v, size=depth.shape[-2:], mode="bilinear", align_corners=False)
+    weight = up(coarse_mask)
+    fallback = up(coarse * cover) / up(cover).clamp(min=1e-6)  # where no coarse mask pixel is near
+    return torch.where(weight > 1e-6, up(coarse * coarse_mask) / weight.clamp(min=1e-6), fallback)
+
+
+def breakdown(model, category, teacher, train, test) -> dict[str, float]:
+    """The rows of the module docstring: {name: mean relative d_depth over ``test``}.
+
+    Args:
+        model: a trained ``C3DM``; category: its ``data_synth`` category.
+        teacher: the teacher it was trained with (its frame places the template).
+        train: training samples (the first 200 fit the kappa alignment); test: held-out samples.
+    """
+    stack = lambda data, key: torch.from_numpy(data.arrays[key])
+    images, mask, depth = stack(test, "image"), stack(test, "mask"), stack(test, "depth")
+    R_gt, alpha_gt, K = stack(test, "R"), stack(test, "alpha"), stack(test, "intrinsics")
+    flip = test.camera == "orthographic"
+    error = lambda d: float(d_depth(d, depth, mask, flip=flip, relative=True).mean())
+
+    pred = c3dm_predictions(model, images, mask)
+    n_align = 200
+    Q = torch.from_numpy(fit_kappa_alignment(
+        c3dm_predictions(model, stack(train, "image")[:n_align], stack(train, "mask")[:n_align])["kappa"],
+        stack(train, "kappa")[:n_align], stack(train, "mask")[:n_align])).float()
+    with torch.no_grad():
+        vertices = deform(model.B(category.kappa_vertices).expand(len(test), -1, -1, -1), pred["alpha"])
+    posed = vertices @ pred["R"].transpose(1, 2) + pred["t"][:, None]
+    own = rasterize(posed, category.faces, K, test.camera, mask.shape[-1]).depth[:, None]
+    rows = {
+        "model": error(pred["depth"]),
+        "own surface @ pred pose": error(fill_missing(own, mask)),
+        "template @ pred pose": error(mean_shape_depth(category, pred["R"], pred["t"], K, test.camera, mask,
+                                                       teacher_frame(category, teacher))),
+    }
+    if category.n_pose == 0:  # gt_shape_at knows no articulated parts
+        kappa_in_gt_frame = torch.einsum("ij,bjhw->bihw", Q, pred["kappa"])
+        for name, kappa in (("GT shape @ pred kappa, GT pose", kappa_in_gt_frame),
+                            ("GT shape @ GT kappa, GT pose", stack(test, "kappa"))):
+            rows[name] = error(depth_along(gt_shape_at(category, kappa, alpha_gt, mask), R_gt))
+    rows["GT depth at map resolution"] = error(map_resolution_depth(depth, mask))
+    return rows
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--category", choices=sorted(bench_c3dm.CATEGORY_WEIGHTS), default="car")
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--model", type=Path, default=None,
+                        help="evaluate this model (C3DM.save; trained with --seed's teacher) instead of training")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    category = get_category(args.category)
+    train = make_dataset(category, 2000, seed=1000 + args.seed, image_size=64, progress=False)
+    test = make_dataset(category, 200, seed=bench_c3dm.TEST_SEED, image_size=64, progress=False)
+    teacher = fit_teacher(train, teacher_basis(category), args.seed)
+    teacher = dataclasses.replace(teacher, config=dataclasses.replace(teacher.config, n_refine_steps=100))
+    if args.model:
+        model = C3DM.load(args.model)
+    else:
+        config = TrainConfig(max_steps=args.steps, seed=args.seed, fresh_pool=200, fresh_every=40, progress=False,
+                             weights=LossWeights(**bench_c3dm.CATEGORY_WEIGHTS[args.category]))
+        model = train_c3dm(train, teacher, config, fresh_source=synthetic_source(category, image_size=64))
+
+    rows = breakdown(model, category, teacher, train, test)
+    trained = args.model.name if args.model else f"{args.steps} steps"
+    print(f"| {args.category}, seed {args.seed}, {trained} | d_depth |\n|---|---:|")
+    for name, value in rows.items():
+        print(f"| {name} | {value:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
