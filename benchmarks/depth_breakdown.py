@@ -51,7 +51,6 @@ from minic3dm.evaluate import (c3dm_predictions, d_depth, fill_missing, fit_kapp
                                mean_shape_depth, teacher_frame)
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.model import C3DM  # noqa: E402
-from minic3dm.nets import deform  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
 from minic3dm.teacher import fit_teacher, teacher_basis  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
@@ -101,20 +100,15 @@ def breakdown(model, category, teacher, train, test) -> dict[str, float]:
         teacher: the teacher it was trained with (its frame places the template).
         train: training samples (the first 200 fit the kappa alignment); test: held-out samples.
     """
-    stack = lambda data, key: torch.from_numpy(data.arrays[key])
+    stack = bench_c3dm.stack
     images, mask, depth = stack(test, "image"), stack(test, "mask"), stack(test, "depth")
     R_gt, alpha_gt, K = stack(test, "R"), stack(test, "alpha"), stack(test, "intrinsics")
     flip = test.camera == "orthographic"
     error = lambda d: float(d_depth(d, depth, mask, flip=flip, relative=True).mean())
 
     pred = c3dm_predictions(model, images, mask)
-    n_align = 200
-    Q = torch.from_numpy(fit_kappa_alignment(
-        c3dm_predictions(model, stack(train, "image")[:n_align], stack(train, "mask")[:n_align])["kappa"],
-        stack(train, "kappa")[:n_align], stack(train, "mask")[:n_align])).float()
-    with torch.no_grad():
-        vertices = deform(model.B(category.kappa_vertices).expand(len(test), -1, -1, -1), pred["alpha"])
-    posed = vertices @ pred["R"].transpose(1, 2) + pred["t"][:, None]
+    with torch.no_grad():  # B(kappa_v) [1; alpha] at the sphere mesh's vertices, posed by R, t
+        posed = model.full_shape(pred["alpha"], pred["R"], category.kappa_vertices, pred["t"])
     own = rasterize(posed, category.faces, K, test.camera, mask.shape[-1]).depth[:, None]
     rows = {
         "model": error(pred["depth"]),
@@ -123,12 +117,17 @@ def breakdown(model, category, teacher, train, test) -> dict[str, float]:
                                                        teacher_frame(category, teacher))),
     }
     if category.n_pose == 0:  # gt_shape_at knows no articulated parts
+        n_align = 200
+        Q = torch.from_numpy(fit_kappa_alignment(
+            c3dm_predictions(model, stack(train, "image")[:n_align], stack(train, "mask")[:n_align])["kappa"],
+            stack(train, "kappa")[:n_align], stack(train, "mask")[:n_align])).float()
         kappa_in_gt_frame = torch.einsum("ij,bjhw->bihw", Q, pred["kappa"])
         for name, kappa in (("GT shape @ pred kappa, GT pose", kappa_in_gt_frame),
                             ("GT shape @ GT kappa, GT pose", stack(test, "kappa"))):
             rows[name] = error(depth_along(gt_shape_at(category, kappa, alpha_gt, mask), R_gt))
     rows["GT depth at map resolution"] = error(map_resolution_depth(depth, mask))
     return rows
+
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
