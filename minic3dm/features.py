@@ -10,12 +10,13 @@ of the luminance at a few scales. At scale sigma (pixels), with ``G`` a Gaussian
 Why this and not colour or edge filters: the appearance loss compares *different instances*
 (other colours) under Lambertian shading ``albedo x shading``. Dropping colour and dividing
 by the local contrast removes most of a multiplicative albedo change, while shading and
-part boundaries, which follow the geometry, remain. Measured on ``data_synth`` batches with
-ground-truth geometry (3 seeds, min-k with k = 6 of 10, loss at a wrong pose / loss at the
-true pose; larger is better): car (perspective), azimuth error 5/10/20/40 deg: 1.12/1.25/
-1.38/1.55 for these features vs 1.06/1.12/1.19/1.28 photometric; face (orthographic):
-1.10/1.20/1.32/1.42 vs 1.04/1.11/1.22/1.43. Colour + Gaussian-derivative edge strength
-scored below photometric on the same test (car 1.03/1.07/1.13/1.25 on one seed).
+part boundaries, which follow the geometry, remain. Measured with ground-truth geometry by
+``benchmarks/percep_landscape.py`` (car, 3 batches of 10 instances, min-k with k = 6, loss at
+a wrong geometry / loss at the true one; larger is better): azimuth error 5/10/20/40 deg:
+1.10/1.17/1.28/1.42 for these features vs 1.04/1.08/1.15/1.20 photometric; the mean shape
+rounded halfway toward an ellipsoid: 1.16 vs 1.08. An earlier one-off test on faces
+(orthographic, azimuth error): 1.10/1.20/1.32/1.42 vs 1.04/1.11/1.22/1.43. Colour +
+Gaussian-derivative edge strength scored below photometric (car, one seed).
 
 ``c`` sets the contrast below which ``f`` is just ``Y - mu`` (flat regions stay quiet) and
 keeps ``f`` on the scale of image intensities, so one pseudo-Huber threshold suits both
