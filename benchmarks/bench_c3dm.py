@@ -81,6 +81,17 @@ TARGETS = {"no repro": "d_depth", "no percep": "kappa err", "no emb-align": "kap
            "no tex": "tex err", "photometric features": "kappa err"}
 
 
+def benchmark_teacher(train, n_basis: int, seed: int, predict_refine_steps: int = 100):
+    """The C3DPO teacher on the training keypoints (``minic3dm.teacher.fit_teacher``), set to
+    refine each fresh pool's lifting for ``predict_refine_steps`` (the fit keeps its own).
+
+    100 instead of the fit's 1500: face R* error 1.7 deg either way, car (D = 5) 29.2 vs 28.1
+    deg, at 1.0 s instead of 5.5 s per 200 car samples (300 fresh samples, seed 1e9+5).
+    """
+    teacher = fit_teacher(train, n_basis, seed)
+    return dataclasses.replace(teacher, config=dataclasses.replace(teacher.config, n_refine_steps=predict_refine_steps))
+
+
 def stack(data, key: str) -> torch.Tensor:
     return torch.from_numpy(data.arrays[key])
 
@@ -210,12 +221,7 @@ def main():
     for seed in sorted(set(args.seeds) | (set(ablation_seeds) if args.ablations else set())):
         train = make_dataset(category, args.n_train, seed=1000 + seed, image_size=args.image_size, progress=False)
         start = time.monotonic()
-        teacher = fit_teacher(train, n_basis, seed)  # minic3dm.teacher
-        # predict() refines each fresh pool's lifting for n_refine_steps: fewer steps for the
-        # pools. 100 instead of 1500: face R* error 1.7 deg either way, car (D = 5) 29.2 vs
-        # 28.1 deg, at 1.0 s instead of 5.5 s per 200 car samples (300 fresh samples, seed 1e9+5).
-        teacher = dataclasses.replace(teacher, config=dataclasses.replace(
-            teacher.config, n_refine_steps=args.predict_refine_steps))
+        teacher = benchmark_teacher(train, n_basis, seed, args.predict_refine_steps)
         print(f"[{args.category} seed {seed}] teacher fitted in {(time.monotonic() - start) / 60:.1f} min",
               flush=True)
         for variant in variants:

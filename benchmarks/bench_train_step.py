@@ -13,7 +13,6 @@ rest). Prints seconds per step and the steps that fit in five minutes.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import platform
 import sys
 import time
@@ -23,11 +22,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 
-from bench_c3dm import CATEGORY_WEIGHTS  # noqa: E402
+from bench_c3dm import CATEGORY_WEIGHTS, benchmark_teacher  # noqa: E402
 from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
-from minic3dm.teacher import fit_teacher, teacher_basis  # noqa: E402
+from minic3dm.teacher import teacher_basis  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
 
 
@@ -47,8 +46,7 @@ def main():
 
     category = get_category(args.category)
     train = make_dataset(category, args.n_train, seed=1000 + args.seed, image_size=64, progress=False)
-    teacher = fit_teacher(train, teacher_basis(category), args.seed)
-    teacher = dataclasses.replace(teacher, config=dataclasses.replace(teacher.config, n_refine_steps=100))
+    teacher = benchmark_teacher(train, teacher_basis(category), args.seed)
     config = TrainConfig(max_steps=args.steps, seed=args.seed, weights=LossWeights(**CATEGORY_WEIGHTS[args.category]),
                          fresh_pool=args.fresh_pool, fresh_every=args.fresh_every, progress=False)
     start = time.monotonic()

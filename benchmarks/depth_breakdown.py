@@ -35,7 +35,6 @@ or ``--model PATH`` to read a model written by ``C3DM.save``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -52,7 +51,7 @@ from minic3dm.evaluate import (c3dm_predictions, d_depth, fill_missing, fit_kapp
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.model import C3DM  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
-from minic3dm.teacher import fit_teacher, teacher_basis  # noqa: E402
+from minic3dm.teacher import teacher_basis  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
 
 
@@ -143,8 +142,7 @@ def main():
     category = get_category(args.category)
     train = make_dataset(category, 2000, seed=1000 + args.seed, image_size=64, progress=False)
     test = make_dataset(category, 200, seed=bench_c3dm.TEST_SEED, image_size=64, progress=False)
-    teacher = fit_teacher(train, teacher_basis(category), args.seed)
-    teacher = dataclasses.replace(teacher, config=dataclasses.replace(teacher.config, n_refine_steps=100))
+    teacher = bench_c3dm.benchmark_teacher(train, teacher_basis(category), args.seed)
     if args.model:
         model = C3DM.load(args.model)
     else:
