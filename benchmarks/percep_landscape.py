@@ -14,8 +14,14 @@ thing made wrong:
   from the box centre).
 
 The table gives loss(wrong) / loss(true), averaged over batches: above 1 the loss prefers the
-truth, and the larger, the sharper its minimum. Only categories without articulation qualify
-(their per-pixel truth is ``X0 + D alpha``).
+truth, and the larger, the sharper its minimum. Beside it, the size of each perturbation: the
+mean shift, over the mask pixels, of a pixel's 3D point projected into its own image (input
+pixels), so that pose and shape errors of the same visible size can be compared. Only
+categories without articulation qualify (their per-pixel truth is ``X0 + D alpha``).
+
+With ``--model PATH`` (a ``C3DM.save`` file) a last row gives the ratio for the model's own
+prediction on the same batches (its basis map, alpha, R and t, all in its own frame, which
+the loss does not depend on).
 
     python benchmarks/percep_landscape.py --category car --seeds 0 1 2
 """
@@ -23,35 +29,40 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from data_synth import get_category, make_dataset, view_rotation
-from minic3dm.features import FilterBankFeatures, PhotometricFeatures
-from minic3dm.losses import min_k_perceptual_loss
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
+
+from bench_c3dm import stack  # noqa: E402  (same folder)
+from data_synth import get_category, make_dataset, view_rotation  # noqa: E402
+from minic3dm.features import FilterBankFeatures, PhotometricFeatures  # noqa: E402
+from minic3dm.geometry import project  # noqa: E402
+from minic3dm.losses import min_k_perceptual_loss  # noqa: E402
+from minic3dm.model import C3DM  # noqa: E402
 
 AZIMUTH_ERRORS = (5.0, 10.0, 20.0, 40.0)
-SHAPE_BLENDS = (0.1, 0.25, 0.5)
+SHAPE_BLENDS = (0.1, 0.25, 0.5, 1.0)
 PLACEHOLDER = (0.0, 1.0, 0.0)
 """A placeholder direction for background map pixels."""
 
 
-def ground_truth(category, data, map_size: int):
-    """Per-pixel truth at map resolution: kappa (B, N, 3), mask (B, 1, H, W), X0 (B, N, 3), D (B, N, n, 3).
+def ground_truth(category, data, map_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The basis at each map pixel's true kappa: X0 (B, N, 3) and D (B, N, n, 3), N = map_size^2.
 
     The map pixel's kappa is the mean of its 2 x 2 input pixels, renormalised (background
     pixels get the placeholder ``PLACEHOLDER``; the loss reads mask pixels only).
     """
-    kappa = torch.from_numpy(data.arrays["kappa"]).float()
-    factor = kappa.shape[-1] // map_size
-    kappa = F.avg_pool2d(kappa, factor)
+    kappa = F.avg_pool2d(stack(data, "kappa").float(), stack(data, "kappa").shape[-1] // map_size)
     empty = kappa.norm(dim=1, keepdim=True) < 1e-3
     kappa = F.normalize(torch.where(empty, torch.tensor(PLACEHOLDER).view(1, 3, 1, 1), kappa), dim=1)
     kappa = kappa.permute(0, 2, 3, 1).reshape(len(data), -1, 3).double()
-    return kappa, category.X0(kappa), category.D(kappa)
+    return category.X0(kappa), category.D(kappa)
 
 
 def rounded(category, X0: torch.Tensor, lam: float) -> torch.Tensor:
@@ -77,29 +88,51 @@ def turned(R: torch.Tensor, degrees: float, generator: torch.Generator) -> torch
     return R @ view_rotation(sign * math.radians(degrees), zero, zero).to(R.dtype)
 
 
-def batch_ratios(category, seed: int, batch: int, image_size: int, k: int) -> dict:
-    """{(features, perturbation): loss(wrong) / loss(true)} on one batch of distinct instances."""
+def image_shift(basis: torch.Tensor, R: torch.Tensor, basis_true: torch.Tensor, R_true: torch.Tensor,
+                alpha: torch.Tensor, t: torch.Tensor, masks: torch.Tensor, K: torch.Tensor, camera_model: str) -> float:
+    """Mean distance (input pixels) between each mask pixel's point projected into its own image
+    under one geometry and under the truth; bases (B, 3, n+1, H', W'), R (B, 3, 3)."""
+    def projected(b, rot):
+        X = b[:, :, 0] + torch.einsum("bcdhw,bd->bchw", b[:, :, 1:], alpha)  # (B, 3, H', W')
+        X_cam = X.flatten(2).transpose(1, 2) @ rot.transpose(1, 2) + t[:, None]  # (B, N, 3)
+        return project(X_cam, K, camera_model)
+    shift = (projected(basis, R) - projected(basis_true, R_true)).norm(dim=-1)  # (B, N)
+    inside = F.avg_pool2d(masks.float(), masks.shape[-1] // basis.shape[-1]).flatten(1) > 0.5
+    return float(shift[inside].mean())
+
+
+def batch_ratios(category, seed: int, batch: int, image_size: int, k: int, model=None) -> dict:
+    """{(column, perturbation): value} on one batch of distinct instances: loss(wrong) / loss(true)
+    per feature extractor, and the perturbation's mean image shift ("shift px"); with a ``model``,
+    a row "model" for its own prediction (no shift: it is in its own frame)."""
     data = make_dataset(category, batch, seed=seed, image_size=image_size, progress=False)
-    read = lambda key: torch.from_numpy(data.arrays[key])
-    images, masks, K = read("image").float(), read("mask"), read("intrinsics").float()
-    R, t, alpha = read("R").float(), read("t").float(), read("alpha").float()
+    images, masks, K = stack(data, "image").float(), stack(data, "mask"), stack(data, "intrinsics").float()
+    R, t, alpha = stack(data, "R").float(), stack(data, "t").float(), stack(data, "alpha").float()
     map_size = image_size // 2
-    kappa, X0, D = ground_truth(category, data, map_size)
+    X0, D = ground_truth(category, data, map_size)
     generator = torch.Generator().manual_seed(seed)
-    geometries = {"truth": (basis_map(X0, D, map_size), R)}
+    truth = basis_map(X0, D, map_size)
+    geometries = {}
     for a in AZIMUTH_ERRORS:
-        geometries[f"azimuth {a:g} deg"] = (geometries["truth"][0], turned(R, a, generator))
+        geometries[f"azimuth {a:g} deg"] = (truth, turned(R, a, generator))
     for lam in SHAPE_BLENDS:
         geometries[f"rounded {lam:g}"] = (basis_map(rounded(category, X0, lam), D, map_size), R)
-    ratios = {}
+    camera_model = category.camera.model
+    values = {("shift px", g): image_shift(b, rot, truth, R, alpha, t, masks, K, camera_model)
+              for g, (b, rot) in geometries.items()}
+    geometries = {g: (b, alpha, rot, t) for g, (b, rot) in geometries.items()}
+    if model is not None:
+        out = model.reconstruct(images, masks, K)
+        geometries["model"] = (out.basis, out.alpha, out.R, out.t)
+        values[("shift px", "model")] = float("nan")
     for name, extractor in (("filter bank", FilterBankFeatures()), ("photometric", PhotometricFeatures())):
         features = extractor(images)
-        loss = {g: float(min_k_perceptual_loss(b, alpha, rot, t, masks, features, K, category.camera.model, k=k))
-                for g, (b, rot) in geometries.items()}
-        for g in geometries:
-            if g != "truth":
-                ratios[(name, g)] = loss[g] / loss["truth"]
-    return ratios
+        loss = lambda b, a, rot, trans: float(min_k_perceptual_loss(b, a, rot, trans, masks, features, K,
+                                                                    camera_model, k=k))
+        true_loss = loss(truth, alpha, R, t)
+        for g, geometry in geometries.items():
+            values[(name, g)] = loss(*geometry) / true_loss
+    return values
 
 
 def main(argv=None):
@@ -110,18 +143,21 @@ def main(argv=None):
     parser.add_argument("--k", type=int, default=6, help="min-k's k (App. A: 6)")
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--model", type=Path, default=None, help="a trained C3DM (C3DM.save) to add as a row")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     category = get_category(args.category)
     if category.n_pose:
         parser.error(f"--category {args.category} is articulated; its per-pixel truth is not X0 + D alpha")
     start = time.monotonic()
-    rows = [batch_ratios(category, 100 + s, args.batch, args.image_size, args.k) for s in args.seeds]
-    features = ("filter bank", "photometric")
-    print(f"{args.category}, {len(rows)} batches of {args.batch}, k = {args.k}: loss(wrong) / loss(true)")
-    print("| perturbation | " + " | ".join(features) + " |\n|---|" + "---:|" * len(features))
-    for g in [g for f, g in rows[0] if f == features[0]]:
-        print(f"| {g} | " + " | ".join(f"{np.mean([r[(f, g)] for r in rows]):.3f}" for f in features) + " |")
+    model = C3DM.load(args.model) if args.model else None
+    rows = [batch_ratios(category, 100 + s, args.batch, args.image_size, args.k, model) for s in args.seeds]
+    columns = ("shift px", "filter bank", "photometric")
+    print(f"{args.category}, {len(rows)} batches of {args.batch}, k = {args.k}: mean image shift of the "
+          f"perturbation and loss(wrong) / loss(true)")
+    print("| perturbation | " + " | ".join(columns) + " |\n|---|" + "---:|" * len(columns))
+    for g in [g for c, g in rows[0] if c == columns[0]]:
+        print(f"| {g} | " + " | ".join(f"{np.mean([r[(c, g)] for r in rows]):.3f}".replace("nan", "n/a") for c in columns) + " |")
     print(f"({time.monotonic() - start:.0f} s)")
 
 

@@ -14,9 +14,8 @@ part boundaries, which follow the geometry, remain. Measured with ground-truth g
 ``benchmarks/percep_landscape.py`` (car, 3 batches of 10 instances, min-k with k = 6, loss at
 a wrong geometry / loss at the true one; larger is better): azimuth error 5/10/20/40 deg:
 1.10/1.17/1.28/1.42 for these features vs 1.04/1.08/1.15/1.20 photometric; the mean shape
-rounded halfway toward an ellipsoid: 1.16 vs 1.08. An earlier one-off test on faces
-(orthographic, azimuth error): 1.10/1.20/1.32/1.42 vs 1.04/1.11/1.22/1.43. Colour +
-Gaussian-derivative edge strength scored below photometric (car, one seed).
+rounded halfway toward an ellipsoid (a 1 px shift): 1.16 vs 1.08. Colour + Gaussian-derivative
+edge strength scored below photometric in an earlier test (car, one seed).
 
 ``c`` sets the contrast below which ``f`` is just ``Y - mu`` (flat regions stay quiet) and
 keeps ``f`` on the scale of image intensities, so one pseudo-Huber threshold suits both
