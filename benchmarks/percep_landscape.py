@@ -58,7 +58,8 @@ def ground_truth(category, data, map_size: int) -> tuple[torch.Tensor, torch.Ten
     The map pixel's kappa is the mean of its 2 x 2 input pixels, renormalised (background
     pixels get the placeholder ``PLACEHOLDER``; the loss reads mask pixels only).
     """
-    kappa = F.avg_pool2d(stack(data, "kappa").float(), stack(data, "kappa").shape[-1] // map_size)
+    kappa = stack(data, "kappa").float()  # (B, 3, H, W)
+    kappa = F.avg_pool2d(kappa, kappa.shape[-1] // map_size)
     empty = kappa.norm(dim=1, keepdim=True) < 1e-3
     kappa = F.normalize(torch.where(empty, torch.tensor(PLACEHOLDER).view(1, 3, 1, 1), kappa), dim=1)
     kappa = kappa.permute(0, 2, 3, 1).reshape(len(data), -1, 3).double()
@@ -127,8 +128,8 @@ def batch_ratios(category, seed: int, batch: int, image_size: int, k: int, model
         values[("shift px", "model")] = float("nan")
     for name, extractor in (("filter bank", FilterBankFeatures()), ("photometric", PhotometricFeatures())):
         features = extractor(images)
-        loss = lambda b, a, rot, trans: float(min_k_perceptual_loss(b, a, rot, trans, masks, features, K,
-                                                                    camera_model, k=k))
+        def loss(b, a, rot, trans) -> float:
+            return float(min_k_perceptual_loss(b, a, rot, trans, masks, features, K, camera_model, k=k))
         true_loss = loss(truth, alpha, R, t)
         for g, geometry in geometries.items():
             values[(name, g)] = loss(*geometry) / true_loss
