@@ -43,8 +43,9 @@ from bench_c3dm import stack  # noqa: E402  (same folder)
 from data_synth import get_category, make_dataset, view_rotation  # noqa: E402
 from minic3dm.features import FilterBankFeatures, PhotometricFeatures  # noqa: E402
 from minic3dm.geometry import project  # noqa: E402
-from minic3dm.losses import min_k_perceptual_loss  # noqa: E402
+from minic3dm.losses import min_k_perceptual_loss, resize_mask  # noqa: E402
 from minic3dm.model import C3DM  # noqa: E402
+from minic3dm.nets import deform  # noqa: E402
 
 AZIMUTH_ERRORS = (5.0, 10.0, 20.0, 40.0)
 SHAPE_BLENDS = (0.1, 0.25, 0.5, 1.0)
@@ -94,11 +95,10 @@ def image_shift(basis: torch.Tensor, R: torch.Tensor, basis_true: torch.Tensor, 
     """Mean distance (input pixels) between each mask pixel's point projected into its own image
     under one geometry and under the truth; bases (B, 3, n+1, H', W'), R (B, 3, 3)."""
     def projected(b, rot):
-        X = b[:, :, 0] + torch.einsum("bcdhw,bd->bchw", b[:, :, 1:], alpha)  # (B, 3, H', W')
-        X_cam = X.flatten(2).transpose(1, 2) @ rot.transpose(1, 2) + t[:, None]  # (B, N, 3)
+        X_cam = deform(b, alpha).flatten(2).transpose(1, 2) @ rot.transpose(1, 2) + t[:, None]  # (B, N, 3)
         return project(X_cam, K, camera_model)
     shift = (projected(basis, R) - projected(basis_true, R_true)).norm(dim=-1)  # (B, N)
-    inside = F.avg_pool2d(masks.float(), masks.shape[-1] // basis.shape[-1]).flatten(1) > 0.5
+    inside = resize_mask(masks, tuple(basis.shape[-2:])).flatten(1)  # the loss's mask pixels
     return float(shift[inside].mean())
 
 
