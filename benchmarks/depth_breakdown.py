@@ -25,6 +25,12 @@ replaced by the true rotation during training).
 - ``GT depth at map resolution``: the ground-truth depth averaged onto the H/2 map pixels and
   read back as ``upsample_maps`` reads the model's: a reference for what H/2 maps cost.
 
+A second table compares silhouettes: the learned surface and the template, rasterised at the
+predicted pose as above, against the true mask (mean over images of IoU, of the mask fraction the
+surface leaves uncovered, and of the surface area outside the mask relative to the mask's). The
+reprojection loss (Eq. 5 / 16) asks every mask pixel's point to project back onto it (coverage);
+the mask loss (Eq. 9, off for cars in App. F) asks the surface to stay inside the mask.
+
 The two ``GT shape`` rows need the instance surface at any kappa, ``X0 + sum_d alpha_d D_d``,
 which ignores articulated parts: they are left out for categories with parts (the face's jaw).
 
@@ -47,7 +53,7 @@ import bench_c3dm  # noqa: E402  (same folder)
 from data_synth import get_category, make_dataset  # noqa: E402
 from data_synth.raster import rasterize  # noqa: E402
 from minic3dm.evaluate import (c3dm_predictions, d_depth, fill_missing, fit_kappa_alignment,  # noqa: E402
-                               mean_shape_depth, teacher_frame)
+                               teacher_frame, template_depth)
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.model import C3DM  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
@@ -91,8 +97,22 @@ def map_resolution_depth(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tenso
     return torch.where(weight > 1e-6, up(coarse * coarse_mask) / weight.clamp(min=1e-6), fallback)
 
 
-def breakdown(model, category, teacher, train, test) -> dict[str, float]:
-    """The rows of the module docstring: {name: mean relative d_depth over ``test``}.
+def silhouette_agreement(covered: torch.Tensor, mask: torch.Tensor) -> dict[str, float]:
+    """Means over images of IoU, uncovered mask fraction, and outside area / mask area.
+
+    Args:
+        covered: (B, 1, H, W) bool, the pixels a rasterised surface covers; mask: same shape, bool.
+    """
+    mask_area = mask.sum((1, 2, 3)).float()
+    iou = (covered & mask).sum((1, 2, 3)) / (covered | mask).sum((1, 2, 3)).float()
+    uncovered = (mask & ~covered).sum((1, 2, 3)) / mask_area
+    outside = (covered & ~mask).sum((1, 2, 3)) / mask_area
+    return {"IoU": float(iou.mean()), "mask uncovered": float(uncovered.mean()), "outside / mask": float(outside.mean())}
+
+
+def breakdown(model, category, teacher, train, test) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """The rows of the module docstring: {name: mean relative d_depth over ``test``}, and the
+    silhouette table: {surface: ``silhouette_agreement``}.
 
     Args:
         model: a trained ``C3DM``; category: its ``data_synth`` category.
@@ -109,12 +129,15 @@ def breakdown(model, category, teacher, train, test) -> dict[str, float]:
     with torch.no_grad():  # B(kappa_v) [1; alpha] at the sphere mesh's vertices, posed by R, t
         posed = model.full_shape(pred["alpha"], pred["R"], category.kappa_vertices, pred["t"])
     own = rasterize(posed, category.faces, K, test.camera, mask.shape[-1]).depth[:, None]
+    template = template_depth(category, pred["R"], pred["t"], K, test.camera, mask.shape[-1],
+                              teacher_frame(category, teacher))
     rows = {
         "model": error(pred["depth"]),
         "own surface @ pred pose": error(fill_missing(own, mask)),
-        "template @ pred pose": error(mean_shape_depth(category, pred["R"], pred["t"], K, test.camera, mask,
-                                                       teacher_frame(category, teacher))),
+        "template @ pred pose": error(fill_missing(template, mask)),
     }
+    silhouettes = {"own surface @ pred pose": silhouette_agreement(own > 0, mask),
+                   "template @ pred pose": silhouette_agreement(template > 0, mask)}
     if category.n_pose == 0:  # gt_shape_at knows no articulated parts
         n_align = 200
         Q = torch.from_numpy(fit_kappa_alignment(
@@ -125,7 +148,7 @@ def breakdown(model, category, teacher, train, test) -> dict[str, float]:
                             ("GT shape @ GT kappa, GT pose", stack(test, "kappa"))):
             rows[name] = error(depth_along(gt_shape_at(category, kappa, alpha_gt, mask), R_gt))
     rows["GT depth at map resolution"] = error(map_resolution_depth(depth, mask))
-    return rows
+    return rows, silhouettes
 
 
 def main():
@@ -150,11 +173,15 @@ def main():
                              weights=LossWeights(**bench_c3dm.CATEGORY_WEIGHTS[args.category]))
         model = train_c3dm(train, teacher, config, fresh_source=synthetic_source(category, image_size=64))
 
-    rows = breakdown(model, category, teacher, train, test)
+    rows, silhouettes = breakdown(model, category, teacher, train, test)
     trained = args.model.name if args.model else f"{args.steps} steps"
     print(f"| {args.category}, seed {args.seed}, {trained} | d_depth |\n|---|---:|")
     for name, value in rows.items():
         print(f"| {name} | {value:.3f} |")
+    columns = list(next(iter(silhouettes.values())))
+    print("\n| silhouette vs mask | " + " | ".join(columns) + " |\n|---|" + "---:|" * len(columns))
+    for name, values in silhouettes.items():
+        print(f"| {name} | " + " | ".join(f"{values[c]:.3f}" for c in columns) + " |")
 
 
 if __name__ == "__main__":
