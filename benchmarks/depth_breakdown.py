@@ -102,6 +102,9 @@ def silhouette_agreement(covered: torch.Tensor, mask: torch.Tensor) -> dict[str,
 
     Args:
         covered: (B, 1, H, W) bool, the pixels a rasterised surface covers; mask: same shape, bool.
+
+    Returns:
+        {"IoU", "mask uncovered", "outside / mask"}: floats, each the mean over the B images.
     """
     mask_area = mask.sum((1, 2, 3)).float()
     iou = (covered & mask).sum((1, 2, 3)) / (covered | mask).sum((1, 2, 3)).float()
