@@ -1,0 +1,142 @@
+"""Can the min-k appearance loss (Eqs. 6-7) alone shape a car's mean surface, when all else is true?
+
+``percep_landscape.py`` asks how sharply the loss singles out the true geometry; this benchmark
+asks whether gradient descent on it gets there. Everything but the mean shape is given: each
+pixel's true canonical coordinate kappa, the true deformation basis ``D(kappa)``, shape code
+alpha, rotation R and translation t. Only the mean surface ``B_0(kappa)`` is learned, by a
+``BasisMLP`` with no shape codes (``D = 0``, sphere residual, as in ``C3DM``), from:
+
+1. 400 steps on the 14 keypoints alone: ``|B_0(kappa_k) - X0(kappa_k)|``, the job of the prior
+   term (Eq. 4) with a perfect teacher; the result is the MLP's interpolation between them;
+2. then ``--steps`` more of that keypoint term plus ``--weight`` times the min-k loss on batches
+   of 10 images (k = 6, 256 pixels per reference), with each feature extractor in turn, and once
+   with the keypoint term alone (the control).
+
+Scored after each stage on 100 held-out images: the mean distance between the learned and
+the true mean surface at 4000 sphere points (design-frame units; the car is 4.4 long), and
+``d_depth`` (relative) of the learned mean plus the true ``D alpha``, rasterised at the true
+pose. For scale, the header line gives the true template's score (``alpha = 0``, the true pose,
+the issue's stretch baseline); the true instance scores ~0.02 (flat triangles).
+
+    python benchmarks/percep_shape_fit.py --steps 1500
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
+
+from bench_c3dm import TEST_SEED, stack  # noqa: E402  (same folder)
+from data_synth import get_category, make_dataset  # noqa: E402
+from data_synth.raster import rasterize  # noqa: E402
+from minic3dm.evaluate import d_depth, fill_missing, mean_shape_depth  # noqa: E402
+from minic3dm.features import FilterBankFeatures, PhotometricFeatures  # noqa: E402
+from minic3dm.losses import min_k_perceptual_loss, sample_sphere  # noqa: E402
+from minic3dm.nets import BasisMLP  # noqa: E402
+
+EXTRACTORS = {"keypoints only": None, "filter bank": FilterBankFeatures(), "photometric": PhotometricFeatures()}
+BACKGROUND_KAPPA = (0.0, 1.0, 0.0)
+"""A placeholder direction for background map pixels (the loss reads mask pixels only)."""
+
+
+def map_kappa(kappa: torch.Tensor) -> torch.Tensor:
+    """(B, 3, H, W) true canonical map -> (B, 3, H/2, W/2) at map resolution, unit vectors."""
+    kappa = F.avg_pool2d(kappa.float(), 2)
+    empty = kappa.norm(dim=1, keepdim=True) < 1e-3
+    return F.normalize(torch.where(empty, torch.tensor(BACKGROUND_KAPPA).view(1, 3, 1, 1), kappa), dim=1)
+
+
+class Scene:
+    """A pool of rendered images with what the loss needs at map resolution, and the test set."""
+
+    def __init__(self, category, pool: int, seed: int):
+        data = make_dataset(category, pool, seed=seed, image_size=64, progress=False)
+        self.arrays = {k: stack(data, k) for k in ("image", "mask", "intrinsics", "R", "t", "alpha")}
+        self.kappa = map_kappa(stack(data, "kappa"))  # (N, 3, 32, 32)
+        D = [category.D(self.kappa[i:i + 50].permute(0, 2, 3, 1).double()).float() for i in range(0, pool, 50)]
+        self.D = torch.cat(D).permute(0, 4, 3, 1, 2)  # (N, 3, n, 32, 32), the loss's basis layout
+        test = make_dataset(category, 100, seed=TEST_SEED, image_size=64, progress=False)
+        self.test = {k: stack(test, k) for k in ("mask", "depth", "intrinsics", "R", "t", "alpha")}
+
+
+def mean_surface_errors(net: BasisMLP, category, scene: Scene, sphere: torch.Tensor) -> tuple[float, float]:
+    """(mean point distance to X0 at the sphere points, d_depth of B_0 + D alpha at the true pose)."""
+    T = scene.test
+    with torch.no_grad():
+        point = float((net(sphere)[..., 0] - category.X0(sphere.double()).float()).norm(dim=-1).mean())
+        kv = category.kappa_vertices
+        V = net(kv)[..., 0] + torch.einsum("bd,vdc->bvc", T["alpha"].float(), category.D(kv.double()).float())
+        X = V @ T["R"].float().transpose(1, 2) + T["t"].float()[:, None]
+        depth = rasterize(X, category.faces, T["intrinsics"].float(), category.camera.model, 64).depth[:, None]
+    return point, float(d_depth(fill_missing(depth, T["mask"]), T["depth"], T["mask"], relative=True).mean())
+
+
+def fit(category, scene: Scene, extractor, steps: int, weight: float, seed: int) -> list[tuple[int, float, float]]:
+    """Stage 1 then stage 2 with one extractor (None: keypoints only); rows (step, point err, d_depth)."""
+    torch.manual_seed(seed)
+    net = BasisMLP(D=0, hidden=64, sphere_residual=True)
+    optimiser = torch.optim.Adam(net.parameters(), 1e-3)
+    kappa_k = category.keypoint_kappa.float()
+    X_k = category.X0(kappa_k.double()).float()
+    sphere = sample_sphere(4000, torch.Generator().manual_seed(1))
+    keypoint_term = lambda: (net(kappa_k)[..., 0] - X_k).norm(dim=-1).mean()
+    for _ in range(400):
+        loss = keypoint_term()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    rows = [(0, *mean_surface_errors(net, category, scene, sphere))]
+    A = scene.arrays
+    features = None if extractor is None else extractor(A["image"].float())
+    order = torch.Generator().manual_seed(seed)
+    for step in range(1, steps + 1):
+        loss = keypoint_term()
+        if features is not None:
+            idx = torch.randperm(len(scene.kappa), generator=order)[:10]
+            basis = torch.cat([net(scene.kappa[idx]), scene.D[idx]], dim=2)  # (10, 3, n+1, 32, 32)
+            loss = loss + weight * min_k_perceptual_loss(
+                basis, A["alpha"][idx].float(), A["R"][idx].float(), A["t"][idx].float(), A["mask"][idx],
+                [f[idx] for f in features], A["intrinsics"][idx].float(), category.camera.model, k=6,
+                n_pixels=256, generator=torch.Generator().manual_seed(step))
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        if step % max(1, steps // 3) == 0 or step == steps:
+            rows.append((step, *mean_surface_errors(net, category, scene, sphere)))
+    return rows
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--weight", type=float, default=1.0, help="weight of the min-k loss")
+    parser.add_argument("--pool", type=int, default=300, help="rendered training images")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    category = get_category("car")
+    start = time.monotonic()
+    scene = Scene(category, args.pool, seed=10_000 + args.seed)
+    T = scene.test
+    template = mean_shape_depth(category, T["R"].float(), T["t"].float(), T["intrinsics"].float(),
+                                category.camera.model, T["mask"])
+    template_error = float(d_depth(template, T["depth"], T["mask"], relative=True).mean())
+    print(f"car, mean surface fitted with the true kappa, D, alpha, R, t; {args.steps} steps after 400 on "
+          f"keypoints; min-k weight {args.weight}; point err / d_depth at the true pose (the true template: "
+          f"{template_error:.3f})")
+    print("| loss | step | point err | d_depth |\n|---|---:|---:|---:|")
+    for name, extractor in EXTRACTORS.items():
+        for step, point, depth in fit(category, scene, extractor, args.steps, args.weight, args.seed):
+            print(f"| {name} | {step} | {point:.3f} | {depth:.3f} |", flush=True)
+    print(f"({time.monotonic() - start:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
