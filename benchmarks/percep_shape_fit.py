@@ -13,10 +13,10 @@ alpha, rotation R and translation t. Only the mean surface ``B_0(kappa)`` is lea
    with the keypoint term alone (the control).
 
 Scored after each stage on 100 held-out images: the mean distance between the learned and
-the true mean surface at 4000 sphere points (design-frame units; the car is 4.4 long), and
+the true mean surface X0 at 4000 sphere points (X0's units, in which the car is 4.19 long), and
 ``d_depth`` (relative) of the learned mean plus the true ``D alpha``, rasterised at the true
 pose. For scale, the header line gives the true template's score (``alpha = 0``, the true pose,
-the issue's stretch baseline); the true instance scores ~0.02 (flat triangles).
+the issue's stretch baseline).
 
     python benchmarks/percep_shape_fit.py --steps 1500
 """
