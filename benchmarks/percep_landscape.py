@@ -53,17 +53,21 @@ PLACEHOLDER = (0.0, 1.0, 0.0)
 """A placeholder direction for background map pixels."""
 
 
-def ground_truth(category, data, map_size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The basis at each map pixel's true kappa: X0 (B, N, 3) and D (B, N, n, 3), N = map_size^2.
+def map_kappa(kappa: torch.Tensor, map_size: int) -> torch.Tensor:
+    """(B, 3, H, W) true canonical map -> (B, 3, map_size, map_size) unit vectors.
 
-    The map pixel's kappa is the mean of its 2 x 2 input pixels, renormalised (background
-    pixels get the placeholder ``PLACEHOLDER``; the loss reads mask pixels only).
+    A map pixel's kappa is the mean of its input pixels, renormalised; background pixels get
+    the placeholder ``PLACEHOLDER`` (the loss reads mask pixels only).
     """
-    kappa = stack(data, "kappa").float()  # (B, 3, H, W)
-    kappa = F.avg_pool2d(kappa, kappa.shape[-1] // map_size)
+    kappa = F.avg_pool2d(kappa.float(), kappa.shape[-1] // map_size)
     empty = kappa.norm(dim=1, keepdim=True) < 1e-3
-    kappa = F.normalize(torch.where(empty, torch.tensor(PLACEHOLDER).view(1, 3, 1, 1), kappa), dim=1)
-    kappa = kappa.permute(0, 2, 3, 1).reshape(len(data), -1, 3).double()
+    return F.normalize(torch.where(empty, torch.tensor(PLACEHOLDER).view(1, 3, 1, 1), kappa), dim=1)
+
+
+def ground_truth(category, data, map_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The basis at each map pixel's true kappa (``map_kappa``): X0 (B, N, 3) and D (B, N, n, 3),
+    N = map_size^2."""
+    kappa = map_kappa(stack(data, "kappa"), map_size).permute(0, 2, 3, 1).reshape(len(data), -1, 3).double()
     return category.X0(kappa), category.D(kappa)
 
 

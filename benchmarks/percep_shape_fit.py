@@ -28,11 +28,11 @@ import time
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 
 from bench_c3dm import TEST_SEED, stack  # noqa: E402  (same folder)
+from percep_landscape import map_kappa  # noqa: E402
 from data_synth import get_category, make_dataset  # noqa: E402
 from data_synth.raster import rasterize  # noqa: E402
 from minic3dm.evaluate import d_depth, fill_missing, mean_shape_depth  # noqa: E402
@@ -41,15 +41,6 @@ from minic3dm.losses import min_k_perceptual_loss, sample_sphere  # noqa: E402
 from minic3dm.nets import BasisMLP  # noqa: E402
 
 EXTRACTORS = {"keypoints only": None, "filter bank": FilterBankFeatures(), "photometric": PhotometricFeatures()}
-BACKGROUND_KAPPA = (0.0, 1.0, 0.0)
-"""A placeholder direction for background map pixels (the loss reads mask pixels only)."""
-
-
-def map_kappa(kappa: torch.Tensor) -> torch.Tensor:
-    """(B, 3, H, W) true canonical map -> (B, 3, H/2, W/2) at map resolution, unit vectors."""
-    kappa = F.avg_pool2d(kappa.float(), 2)
-    empty = kappa.norm(dim=1, keepdim=True) < 1e-3
-    return F.normalize(torch.where(empty, torch.tensor(BACKGROUND_KAPPA).view(1, 3, 1, 1), kappa), dim=1)
 
 
 class Scene:
@@ -58,7 +49,7 @@ class Scene:
     def __init__(self, category, pool: int, seed: int):
         data = make_dataset(category, pool, seed=seed, image_size=64, progress=False)
         self.arrays = {k: stack(data, k) for k in ("image", "mask", "intrinsics", "R", "t", "alpha")}
-        self.kappa = map_kappa(stack(data, "kappa"))  # (N, 3, 32, 32)
+        self.kappa = map_kappa(stack(data, "kappa"), 32)  # (N, 3, 32, 32), the H/2 map
         D = [category.D(self.kappa[i:i + 50].permute(0, 2, 3, 1).double()).float() for i in range(0, pool, 50)]
         self.D = torch.cat(D).permute(0, 4, 3, 1, 2)  # (N, 3, n, 32, 32), the loss's basis layout
         test = make_dataset(category, 100, seed=TEST_SEED, image_size=64, progress=False)
