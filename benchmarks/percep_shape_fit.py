@@ -44,7 +44,18 @@ EXTRACTORS = {"keypoints only": None, "filter bank": FilterBankFeatures(), "phot
 
 
 class Scene:
-    """A pool of rendered images with what the loss needs at map resolution, and the test set."""
+    """A pool of rendered images with what the loss needs at map resolution, the test set, and
+    the true surface at the points where the fits are scored (computed once: X0 and D solve for
+    the car's radial hull at every point).
+
+    Attributes:
+        arrays: the pool's image (N, 3, 64, 64), mask (N, 1, 64, 64), intrinsics (N, 3, 3),
+            R (N, 3, 3), t (N, 3), alpha (N, n).
+        kappa: (N, 3, 32, 32) true canonical maps at map resolution; D: (N, 3, n, 32, 32).
+        test: the test set's mask, depth, intrinsics, R, t, alpha (100 images).
+        sphere: (4000, 3) scoring points on S^2; X0_sphere: (4000, 3) the true mean surface there.
+        D_vertices: (V, n, 3) the true basis at the sphere mesh's vertices.
+    """
 
     def __init__(self, category, pool: int, seed: int):
         data = make_dataset(category, pool, seed=seed, image_size=64, progress=False)
@@ -54,15 +65,17 @@ class Scene:
         self.D = torch.cat(D).permute(0, 4, 3, 1, 2)  # (N, 3, n, 32, 32), the loss's basis layout
         test = make_dataset(category, 100, seed=TEST_SEED, image_size=64, progress=False)
         self.test = {k: stack(test, k) for k in ("mask", "depth", "intrinsics", "R", "t", "alpha")}
+        self.sphere = sample_sphere(4000, torch.Generator().manual_seed(1))
+        self.X0_sphere = category.X0(self.sphere.double()).float()
+        self.D_vertices = category.D(category.kappa_vertices.double()).float()
 
 
-def mean_surface_errors(net: BasisMLP, category, scene: Scene, sphere: torch.Tensor) -> tuple[float, float]:
+def mean_surface_errors(net: BasisMLP, category, scene: Scene) -> tuple[float, float]:
     """(mean point distance to X0 at the sphere points, d_depth of B_0 + D alpha at the true pose)."""
     T = scene.test
     with torch.no_grad():
-        point = float((net(sphere)[..., 0] - category.X0(sphere.double()).float()).norm(dim=-1).mean())
-        kv = category.kappa_vertices
-        V = net(kv)[..., 0] + torch.einsum("bd,vdc->bvc", T["alpha"].float(), category.D(kv.double()).float())
+        point = float((net(scene.sphere)[..., 0] - scene.X0_sphere).norm(dim=-1).mean())
+        V = net(category.kappa_vertices)[..., 0] + torch.einsum("bd,vdc->bvc", T["alpha"].float(), scene.D_vertices)
         X = V @ T["R"].float().transpose(1, 2) + T["t"].float()[:, None]
         depth = rasterize(X, category.faces, T["intrinsics"].float(), category.camera.model, 64).depth[:, None]
     return point, float(d_depth(fill_missing(depth, T["mask"]), T["depth"], T["mask"], relative=True).mean())
@@ -75,14 +88,13 @@ def fit(category, scene: Scene, extractor, steps: int, weight: float, seed: int)
     optimiser = torch.optim.Adam(net.parameters(), 1e-3)
     kappa_k = category.keypoint_kappa.float()
     X_k = category.X0(kappa_k.double()).float()
-    sphere = sample_sphere(4000, torch.Generator().manual_seed(1))
     keypoint_term = lambda: (net(kappa_k)[..., 0] - X_k).norm(dim=-1).mean()
     for _ in range(400):
         loss = keypoint_term()
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-    rows = [(0, *mean_surface_errors(net, category, scene, sphere))]
+    rows = [(0, *mean_surface_errors(net, category, scene))]
     A = scene.arrays
     features = None if extractor is None else extractor(A["image"].float())
     order = torch.Generator().manual_seed(seed)
@@ -99,7 +111,7 @@ def fit(category, scene: Scene, extractor, steps: int, weight: float, seed: int)
         loss.backward()
         optimiser.step()
         if step % max(1, steps // 3) == 0 or step == steps:
-            rows.append((step, *mean_surface_errors(net, category, scene, sphere)))
+            rows.append((step, *mean_surface_errors(net, category, scene)))
     return rows
 
 
