@@ -6,7 +6,8 @@ Setting (per category, per seed):
 2. Teacher: ``minic3dm.teacher.fit_teacher`` (C3DPO) on the training keypoints only (orthographic: image-plane units from
    ``unproject_orthographic``; perspective: pixels and K), ``n_basis`` = ``--n-basis``
    (default ``minic3dm.teacher.teacher_basis``).
-3. C3DM: ``train_c3dm`` for ``--minutes`` of wall-clock training (rendering, teacher fit and
+3. C3DM: the category's settings (``CATEGORY_WEIGHTS``, ``CATEGORY_FEATURES``,
+   ``CATEGORY_MODEL``), ``train_c3dm`` for ``--minutes`` of wall-clock training (rendering, teacher fit and
    evaluation not counted; ``--steps`` trains a fixed number of steps instead, which makes
    ablations comparable on a shared machine), fresh samples on by default (``--fresh-pool``; 0 trains on the
    fixed training set); the pools' teacher targets come from ``teacher.predict`` with
@@ -28,7 +29,8 @@ Setting (per category, per seed):
    - rotation error (degrees) after the same teacher-to-object frame alignment, and the
      texture error (mean absolute RGB error of C(kappa; beta) on the mask, App. B).
 5. ``--ablations [NAME ...]``: the full loss stack against runs with one loss switched off (and
-   the photometric instead of the filter-bank features); no names: every ablation.
+   with the other feature extractor than the category's own); no names: every ablation that
+   changes something for the category.
 
 Run: ``python benchmarks/bench_c3dm.py --category car --minutes 5 --seeds 0 1 2 [--ablations]``
 (``--help`` for the rest). Prints a markdown table; ``--results benchmarks/RESULTS.md`` also
@@ -57,7 +59,7 @@ from minic3dm.io import write_text  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.teacher import fit_teacher, teacher_basis  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
-from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
+from minic3dm.train import TrainConfig, default_model_config, train_c3dm  # noqa: E402
 
 SECTION = "## C3DM: {category}"
 TEST_SEED = 7
@@ -68,7 +70,29 @@ TEST_SEED = 7
 # 0.411 / 0.306 / 17.3 / 11.6; emb-align 1 + w_R 1: 0.389 / 0.282 / 19.2 / 11.7; all three (the
 # choice): 0.361 / 0.296 / 19.0 / 12.7. Faces keep App. F (percep 1 at 1200 steps: 0.278 / 0.310 /
 # 9.3 deg against 0.281 / 0.303 / 9.6 with 0.1).
-CATEGORY_WEIGHTS = {"car": {"w_percep": 1.0}, "face": {"w_mask": 1.0}}
+#
+# Cars, ours (session 9): the plain photometric comparison in the appearance losses, the min-k
+# loss kept out of Phi (``LossWeights.percep_into_phi``) and Phi given the image's context
+# (``C3DMConfig.phi_context``). Measured at 1500 steps, seeds 0 / 1 / 2, d_depth (template at
+# pred R): 0.323 (0.277) / 0.624 (0.582) / 0.339 (0.296) against 0.371 (0.285) / 0.633 (0.562) /
+# 0.361 (0.282) without the three; see RESULTS.md, session 9, for each one alone.
+CATEGORY_WEIGHTS = {"car": {"w_percep": 1.0, "percep_into_phi": False}, "face": {"w_mask": 1.0}}
+CATEGORY_FEATURES = {"car": "photometric", "face": "filterbank"}
+CATEGORY_MODEL = {"car": {"phi_context": True}, "face": {}}  # C3DMConfig fields beyond the defaults
+
+
+def category_setup(name: str, sample: dict, teacher) -> dict:
+    """The category's ``TrainConfig`` fields besides the weights: ``features`` and ``model``.
+
+    Args:
+        name: category name (unlisted ones get the filter bank and the default networks).
+        sample: one sample of the training data; teacher: its ``fit_teacher`` result (D).
+    """
+    D = int(teacher.basis.shape[0]) - 1
+    return {"features": CATEGORY_FEATURES.get(name, "filterbank"),
+            "model": default_model_config(sample, D, **CATEGORY_MODEL.get(name, {}))}
+
+
 ABLATIONS = {
     "no repro": ("weights", {"w_repro": 0.0}),
     "no percep": ("weights", {"w_percep": 0.0}),
@@ -76,9 +100,18 @@ ABLATIONS = {
     "no mask": ("weights", {"w_mask": 0.0}),
     "no tex": ("weights", {"w_tex_photo": 0.0, "w_tex_percep": 0.0}),
     "photometric features": ("features", "photometric"),
+    "filter-bank features": ("features", "filterbank"),
 }
 TARGETS = {"no repro": "d_depth", "no percep": "kappa err", "no emb-align": "kappa err", "no mask": "d_depth",
-           "no tex": "tex err", "photometric features": "kappa err"}
+           "no tex": "tex err", "photometric features": "kappa err", "filter-bank features": "kappa err"}
+
+
+def applies(variant: str, name: str) -> bool:
+    """Whether an ablation changes anything for the category (not a loss it has off, not its own features)."""
+    if variant == "no mask":
+        return bool(CATEGORY_WEIGHTS[name].get("w_mask"))
+    kind, change = ABLATIONS[variant]
+    return kind != "features" or change != CATEGORY_FEATURES[name]
 
 
 def benchmark_teacher(train, n_basis: int, seed: int, predict_refine_steps: int = 100):
@@ -132,16 +165,15 @@ def evaluate(model, category, teacher, train, test) -> dict:
 
 def run(args, category, train, test, teacher, seed: int, variant: str) -> dict:
     weights = dict(CATEGORY_WEIGHTS[args.category])
-    features = "filterbank"
+    setup = category_setup(args.category, train[0], teacher)
     if variant != "full":
         kind, change = ABLATIONS[variant]
         if kind == "weights":
             weights.update(change)
         else:
-            features = change
+            setup["features"] = change
     config = TrainConfig(max_steps=args.steps, max_minutes=None if args.steps else args.minutes, seed=seed, weights=LossWeights(**weights),
-                         features=features, fresh_pool=args.fresh_pool, fresh_every=args.fresh_every,
-                         progress=args.progress)
+                         fresh_pool=args.fresh_pool, fresh_every=args.fresh_every, progress=args.progress, **setup)
     source = synthetic_source(category, image_size=args.image_size) if args.fresh_pool else None
     start = time.monotonic()
     model = train_c3dm(train, teacher, config, fresh_source=source)
@@ -215,7 +247,7 @@ def main():
     rows = []
     if args.ablations is not None:
         chosen = args.ablations or list(ABLATIONS)
-        args.ablations = [v for v in ABLATIONS if v in chosen and (v != "no mask" or CATEGORY_WEIGHTS[args.category].get("w_mask"))]
+        args.ablations = [v for v in ABLATIONS if v in chosen and applies(v, args.category)]
     variants = ["full"] + (args.ablations or [])
     ablation_seeds = args.ablation_seeds or args.seeds[:1]
     for seed in sorted(set(args.seeds) | (set(ablation_seeds) if args.ablations else set())):

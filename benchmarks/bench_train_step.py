@@ -22,7 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 
-from bench_c3dm import CATEGORY_WEIGHTS, benchmark_teacher  # noqa: E402
+from bench_c3dm import CATEGORY_WEIGHTS, benchmark_teacher, category_setup  # noqa: E402
 from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
@@ -48,7 +48,8 @@ def main():
     train = make_dataset(category, args.n_train, seed=1000 + args.seed, image_size=64, progress=False)
     teacher = benchmark_teacher(train, teacher_basis(category), args.seed)
     config = TrainConfig(max_steps=args.steps, seed=args.seed, weights=LossWeights(**CATEGORY_WEIGHTS[args.category]),
-                         fresh_pool=args.fresh_pool, fresh_every=args.fresh_every, progress=False)
+                         fresh_pool=args.fresh_pool, fresh_every=args.fresh_every, progress=False,
+                         **category_setup(args.category, train[0], teacher))
     start = time.monotonic()
     train_c3dm(train, teacher, config, fresh_source=synthetic_source(category, image_size=64))
     per_step = (time.monotonic() - start) / args.steps

@@ -173,7 +173,8 @@ def main():
         model = C3DM.load(args.model)
     else:
         config = TrainConfig(max_steps=args.steps, seed=args.seed, fresh_pool=200, fresh_every=40, progress=False,
-                             weights=LossWeights(**bench_c3dm.CATEGORY_WEIGHTS[args.category]))
+                             weights=LossWeights(**bench_c3dm.CATEGORY_WEIGHTS[args.category]),
+                             **bench_c3dm.category_setup(args.category, train[0], teacher))
         model = train_c3dm(train, teacher, config, fresh_source=synthetic_source(category, image_size=64))
 
     rows, silhouettes = breakdown(model, category, teacher, train, test)

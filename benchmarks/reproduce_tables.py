@@ -48,7 +48,7 @@ from tqdm.auto import tqdm  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_c3dm import CATEGORY_WEIGHTS, write_section  # noqa: E402
+from bench_c3dm import CATEGORY_WEIGHTS, category_setup, write_section  # noqa: E402
 from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.evaluate import (ICPSettings, align_for_pcl, c3dm_clouds, c3dm_predictions,  # noqa: E402
                                canonical_map_error, chamfer, d_depth, fit_kappa_alignment, fscore_curve, gt_cloud,
@@ -107,7 +107,9 @@ QUICK = Settings(n_train=40, n_test=2, steps=2, fresh_pool=10, fresh_every=2, te
 
 
 def category_weights(name: str) -> dict:
-    """bench_c3dm's tuned weights where it has them; otherwise App. F (mask loss for birds, faces)."""
+    """bench_c3dm's tuned weights where it has them; otherwise App. F (mask loss for birds, faces).
+
+    (Features and networks likewise come from ``bench_c3dm.category_setup``.)"""
     return dict(CATEGORY_WEIGHTS.get(name, {"w_mask": 1.0} if name in ("bird", "face") else {}))
 
 
@@ -196,7 +198,8 @@ def prepare(name: str, s: Settings) -> Context:
 
 def train_run(ctx: Context, teacher, weights: LossWeights, s: Settings):
     config = TrainConfig(max_steps=s.steps, max_minutes=None if s.steps else s.minutes, seed=RUN_SEED, weights=weights,
-                         fresh_pool=s.fresh_pool, fresh_every=s.fresh_every, progress=True)
+                         fresh_pool=s.fresh_pool, fresh_every=s.fresh_every, progress=True,
+                         **category_setup(ctx.name, ctx.train[0], teacher))
     start = time.monotonic()
     model = train_c3dm(ctx.train, teacher, config, fresh_source=synthetic_source(ctx.category, s.image_size))
     return model, (time.monotonic() - start) / 60

@@ -102,6 +102,9 @@ class C3DMConfig:
             21.5 deg. Note that the synthetic categories are radial hulls over S^2
             (``data_synth``), so their ground-truth kappa is the direction of the template
             point: this prior suits them more than it may suit real data; False gives App. A.
+        phi_context: ours: Phi also reads the global heads' hidden vector and the pixel
+            coordinates (``nets.CanonicalMapHead``); False gives App. A's head. Measured in
+            ``benchmarks/RESULTS.md`` (session 9).
     """
 
     D: int = 10
@@ -116,6 +119,7 @@ class C3DMConfig:
     intrinsics: tuple[tuple[float, ...], ...] = ((64.0, 0.0, 32.0), (0.0, 64.0, 32.0), (0.0, 0.0, 1.0))
     ortho_distance: float = 5.0
     sphere_residual: bool = True
+    phi_context: bool = False
 
     def __post_init__(self):
         self.widths = tuple(int(w) for w in self.widths)
@@ -254,7 +258,8 @@ class C3DM(nn.Module):
         super().__init__()
         self.config = config
         self.backbone = Backbone(config.widths, config.fused_channels)
-        self.phi = CanonicalMapHead(config.fused_channels, config.phi_hidden)
+        self.phi = CanonicalMapHead(config.fused_channels, config.phi_hidden,
+                                    config.head_hidden if config.phi_context else None)
         # The global heads read the whole last-stage map (H/16 x W/16 x widths[-1]), flattened,
         # not the backbone's spatial mean: after GroupNorm that mean hardly varies between
         # images. Measured on rotation-only training, 2000 car images: from the mean, no
@@ -296,9 +301,11 @@ class C3DM(nn.Module):
         B = images.shape[0]
         camera_model, K = self._camera(camera, B, images)
         fused, _ = self.backbone(images, masks)  # (B, Cf, H', W'); the mean-pooled vector is unused
-        kappa = self.phi(fused)  # (B, 3, H', W')
+        pooled = self._last_stage.flatten(1)
+        context = self.heads.trunk(pooled) if self.config.phi_context else None  # (B, head_hidden)
+        kappa = self.phi(fused, context)  # (B, 3, H', W')
         mask = check_masks(masks, B, tuple(kappa.shape[-2:]))  # (B, 1, H', W')
-        alpha, beta, R = self.heads(self._last_stage.flatten(1))
+        alpha, beta, R = self.heads(pooled)
         basis = self.B(kappa, basis_support(masks, tuple(kappa.shape[-2:])))  # (B, 3, D+1, H', W')
         X = deform(basis, alpha)  # (B, 3, H', W'), Eq. (1)
         t = solve_translation(X, R, mask, K, camera_model, (H, W), self.config.ortho_distance)

@@ -101,14 +101,39 @@ class Backbone(nn.Module):
 
 
 class CanonicalMapHead(nn.Module):
-    """Phi (Sec. 3.1): fused features -> canonical map ``kappa``, unit norm per pixel."""
+    """Phi (Sec. 3.1): fused features -> canonical map ``kappa``, unit norm per pixel.
 
-    def __init__(self, in_channels: int = 32, hidden: int = 32):
+    With ``context_features`` set (ours, ``C3DMConfig.phi_context``), Phi also sees the whole
+    image: a vector describing it (the global heads' hidden layer, where the viewpoint is
+    read) and each pixel's position in the image, both mapped linearly to a per-channel bias
+    added to the fused map. Without them, a pixel on a uniformly painted panel knows where it
+    is on the object only through the hypercolumn's coarse deep branch.
+
+    Args:
+        in_channels: channels Cf of the fused map.
+        hidden: hidden channels.
+        context_features: size of the context vector, or None for App. A's plain head.
+    """
+
+    def __init__(self, in_channels: int = 32, hidden: int = 32, context_features: int | None = None):
         super().__init__()
         self.net = nn.Sequential(_conv_block(in_channels, hidden), nn.Conv2d(hidden, 3, 1))
+        self.context = None if context_features is None else nn.Linear(context_features, in_channels)
+        self.position = None if context_features is None else nn.Conv2d(2, in_channels, 1)
 
-    def forward(self, fused: torch.Tensor) -> torch.Tensor:
-        """(B, Cf, H', W') -> kappa (B, 3, H', W') with |kappa| = 1 at every pixel."""
+    def forward(self, fused: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, Cf, H', W') [, context (B, F)] -> kappa (B, 3, H', W') with |kappa| = 1 at every pixel."""
+        if (context is None) != (self.context is None):
+            raise ValueError("context must be given exactly when the head was built with context_features")
+        if context is not None:
+            B, _, Hp, Wp = fused.shape
+            if context.shape != (B, self.context.in_features):
+                raise ValueError(f"context must have shape (B, F) = ({B}, {self.context.in_features}), "
+                                 f"got {tuple(context.shape)}")
+            ys = torch.linspace(-1, 1, Hp, device=fused.device, dtype=fused.dtype)
+            xs = torch.linspace(-1, 1, Wp, device=fused.device, dtype=fused.dtype)
+            grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None]  # (1, 2, H', W'): (y, x) in [-1, 1]
+            fused = fused + self.context(context)[:, :, None, None] + self.position(grid)
         return F.normalize(self.net(fused), dim=1, eps=1e-8)
 
 

@@ -47,7 +47,7 @@ from minic3dm.checkpoint import load_checkpoint, save_checkpoint
 from minic3dm.features import FilterBankFeatures, PhotometricFeatures
 from minic3dm.losses import (LossWeights, emb_align_loss, mask_loss, min_k_perceptual_loss, prior_loss,
                              ray_projection_loss, reprojection_loss, sample_sphere, texture_loss, total_loss)
-from minic3dm.model import C3DM, C3DMConfig, C3DMOutput, CameraSpec
+from minic3dm.model import C3DM, C3DMConfig, C3DMOutput, CameraSpec, basis_support
 from minic3dm.sampling import FreshPools, TrainingPool, allowed_pairs, check_samples, collate
 
 
@@ -71,7 +71,9 @@ class TrainConfig:
         weights: loss weights and thresholds (``LossWeights``); a zero weight switches its
             term off. ``weights.k`` is the k of the min-k loss (App. A: 6).
         features: ``"filterbank"`` (the download-free perceptual features) or
-            ``"photometric"`` (raw colours) for the appearance losses.
+            ``"photometric"`` (raw colours) for the appearance losses. The filter bank won
+            on faces, raw colours on cars (``benchmarks/RESULTS.md``; the benchmark picks
+            per category, ``bench_c3dm.CATEGORY_FEATURES``).
         inverse_propensity: sample by the inverse azimuth propensity (App. A); False: uniform.
         azimuth_bins: bins of the azimuth histogram. App. A: 16.
         fresh_pool: samples rendered by the ``fresh_source`` per refresh (0: train on
@@ -82,7 +84,7 @@ class TrainConfig:
             starts, training resumes from it.
         checkpoint_every: steps between checkpoints (one is also written at the end).
         model: the network sizes; None takes D from the teacher and the image size and
-            camera from the data, with the other ``C3DMConfig`` defaults.
+            camera from the data, with the other ``C3DMConfig`` defaults (``default_model_config``).
         progress: show a tqdm progress bar.
     """
 
@@ -157,7 +159,9 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
         terms["repro"] = (ray_projection_loss(out.X, out.R, masks, K, weights.eps_ray) if cam == "perspective"
                           else reprojection_loss(out.X, out.R, masks, K, weights.eps_repro)).loss
     if w["percep"]:
-        terms["percep"] = min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
+        basis = out.basis if weights.percep_into_phi else model.B(
+            out.kappa.detach(), basis_support(masks, tuple(out.kappa.shape[-2:])))  # same values, no path to Phi
+        terms["percep"] = min_k_perceptual_loss(basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
                                                 weights.k, weights.eps_percep, allowed, n_pixels=weights.percep_pixels,
                                                 generator=generator)
     if w["emb_align"]:
@@ -178,12 +182,20 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
 # ----------------------------------------------------------------------------- the loop
 
 
+def default_model_config(sample: dict, D: int, **fields) -> C3DMConfig:
+    """The ``C3DMConfig`` that training builds when ``TrainConfig.model`` is None.
+
+    Args:
+        sample: one sample dict of the dataset (its image size, camera model and intrinsics).
+        D: the teacher's number of basis vectors.
+        **fields: other ``C3DMConfig`` fields to set (e.g. ``phi_context=True``).
+    """
+    return C3DMConfig(D=D, image_size=int(sample["image"].shape[-1]), camera_model=sample["camera"],
+                      intrinsics=tuple(map(tuple, sample["intrinsics"].tolist())), **fields)
+
+
 def _build_model(config: TrainConfig, sample: dict, D: int) -> C3DM:
-    if config.model is None:
-        model_config = C3DMConfig(D=D, image_size=int(sample["image"].shape[-1]), camera_model=sample["camera"],
-                                  intrinsics=tuple(map(tuple, sample["intrinsics"].tolist())))
-    else:
-        model_config = config.model
+    model_config = default_model_config(sample, D) if config.model is None else config.model
     if model_config.D != D:
         raise ValueError(f"config.model.D is {model_config.D}, but the teacher has D = {D} basis vectors")
     with torch.random.fork_rng(devices=[]):  # seeded initialisation without touching the global RNG

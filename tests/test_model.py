@@ -14,11 +14,11 @@ from minic3dm.nets import deform
 TINY = dict(widths=(8, 16, 16, 16), fused_channels=8, head_hidden=16, mlp_hidden=16, D_beta=4)
 
 
-def tiny_model(camera_model="perspective", image_size=32, D=3, seed=0):
+def tiny_model(camera_model="perspective", image_size=32, D=3, seed=0, **fields):
     K = ((26.0, 0.0, 16.0), (0.0, 26.0, 16.0), (0.0, 0.0, 1.0))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return C3DM(C3DMConfig(D=D, image_size=image_size, camera_model=camera_model, intrinsics=K, **TINY))
+        return C3DM(C3DMConfig(D=D, image_size=image_size, camera_model=camera_model, intrinsics=K, **TINY, **fields))
 
 
 @pytest.fixture(scope="module")
@@ -200,6 +200,30 @@ def test_bad_inputs_raise_named_errors(sphere_scene):
         model.full_shape(torch.zeros(2, 5), torch.eye(3).expand(2, 3, 3), torch.randn(10, 3))
     with pytest.raises(ValueError, match="image_size"):
         C3DMConfig(image_size=40)
+
+
+def test_phi_context_makes_kappa_depend_on_the_global_vector_and_round_trips(tmp_path, sphere_scene):
+    """With ``phi_context`` the canonical map of an image changes when only the global context
+    changes (here: the heads' trunk), stays on S^2, and the model saves and loads."""
+    images, masks = sphere_scene["images"], sphere_scene["masks"]
+    plain, model = tiny_model(), tiny_model(phi_context=True)
+    assert plain.phi.context is None and model.phi.context.in_features == model.config.head_hidden
+    out = model(images, masks)
+    assert torch.allclose(out.kappa.norm(dim=1), torch.ones(()), atol=1e-5)
+    with torch.no_grad():
+        model.heads.trunk[0].bias.add_(1.0)  # moves the context vector, not the fused map
+        moved = model(images, masks).kappa
+        model.heads.trunk[0].bias.sub_(1.0)
+    assert (moved - out.kappa).abs().max() > 1e-3
+    path = tmp_path / "context.pt"
+    model.save(path)
+    loaded = C3DM.load(path)
+    assert loaded.config.phi_context is True
+    assert torch.equal(loaded.reconstruct(images, masks).kappa, model.reconstruct(images, masks).kappa)
+    with pytest.raises(ValueError, match="context"):
+        model.phi(torch.zeros(1, 8, 16, 16))
+    with pytest.raises(ValueError, match="context must have shape"):
+        model.phi(torch.zeros(1, 8, 16, 16), torch.zeros(1, 5))
 
 
 def test_files_from_before_sphere_residual_load_without_it():
