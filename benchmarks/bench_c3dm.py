@@ -111,7 +111,7 @@ def applies(variant: str, name: str) -> bool:
     if variant == "no mask":
         return bool(CATEGORY_WEIGHTS[name].get("w_mask"))
     kind, change = ABLATIONS[variant]
-    return kind != "features" or change != CATEGORY_FEATURES[name]
+    return kind != "features" or change != CATEGORY_FEATURES.get(name, "filterbank")
 
 
 def benchmark_teacher(train, n_basis: int, seed: int, predict_refine_steps: int = 100):
@@ -248,6 +248,9 @@ def main():
     if args.ablations is not None:
         chosen = args.ablations or list(ABLATIONS)
         args.ablations = [v for v in ABLATIONS if v in chosen and applies(v, args.category)]
+        skipped = [v for v in chosen if v not in args.ablations]
+        if skipped:
+            print(f"skipped (no change for {args.category}): {', '.join(skipped)}", flush=True)
     variants = ["full"] + (args.ablations or [])
     ablation_seeds = args.ablation_seeds or args.seeds[:1]
     for seed in sorted(set(args.seeds) | (set(ablation_seeds) if args.ablations else set())):

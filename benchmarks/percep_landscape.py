@@ -1,6 +1,7 @@
 """How sharply does the min-k appearance loss (Eqs. 6-7) single out the true geometry?
 
-The training ablation (``bench_c3dm.py --ablations "photometric features"``) asks whether the
+The training ablations (``bench_c3dm.py --ablations "photometric features"`` for faces,
+``"filter-bank features"`` for cars, whose default is raw colours) ask whether the
 download-free filter-bank features train a better model than raw colours. This benchmark asks
 the question under the loss itself, with no training: on batches of rendered images of distinct
 instances, ``min_k_perceptual_loss`` is evaluated at the ground truth that ``data_synth`` knows

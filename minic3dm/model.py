@@ -103,8 +103,9 @@ class C3DMConfig:
             (``data_synth``), so their ground-truth kappa is the direction of the template
             point: this prior suits them more than it may suit real data; False gives App. A.
         phi_context: ours: Phi also reads the global heads' hidden vector and the pixel
-            coordinates (``nets.CanonicalMapHead``); False gives App. A's head. Measured in
-            ``benchmarks/RESULTS.md`` (session 9).
+            coordinates (``nets.CanonicalMapHead``; zero-initialised, so training starts from
+            App. A's head); False gives App. A's head. Measured with the car's other settings
+            in ``benchmarks/RESULTS.md``, session 9.
     """
 
     D: int = 10
@@ -135,6 +136,9 @@ class C3DMConfig:
             raise ValueError(f"image_size must be a positive multiple of 16, got {self.image_size!r}")
         if len(self.intrinsics) != 3 or any(len(row) != 3 for row in self.intrinsics):
             raise ValueError(f"intrinsics must be a 3 x 3 matrix, got {self.intrinsics!r}")
+        for name in ("sphere_residual", "phi_context"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         CameraSpec(self.camera_model, self.K)  # validates the model name
 
     @property
@@ -301,11 +305,10 @@ class C3DM(nn.Module):
         B = images.shape[0]
         camera_model, K = self._camera(camera, B, images)
         fused, _ = self.backbone(images, masks)  # (B, Cf, H', W'); the mean-pooled vector is unused
-        pooled = self._last_stage.flatten(1)
-        context = self.heads.trunk(pooled) if self.config.phi_context else None  # (B, head_hidden)
-        kappa = self.phi(fused, context)  # (B, 3, H', W')
+        hidden = self.heads.trunk(self._last_stage.flatten(1))  # (B, head_hidden)
+        kappa = self.phi(fused, hidden if self.config.phi_context else None)  # (B, 3, H', W')
         mask = check_masks(masks, B, tuple(kappa.shape[-2:]))  # (B, 1, H', W')
-        alpha, beta, R = self.heads(pooled)
+        alpha, beta, R = self.heads.from_hidden(hidden)
         basis = self.B(kappa, basis_support(masks, tuple(kappa.shape[-2:])))  # (B, 3, D+1, H', W')
         X = deform(basis, alpha)  # (B, 3, H', W'), Eq. (1)
         t = solve_translation(X, R, mask, K, camera_model, (H, W), self.config.ortho_distance)

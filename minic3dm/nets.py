@@ -4,7 +4,8 @@ Five small modules, composed by ``minic3dm.model``:
 
 - ``Backbone``: a conv net trained from scratch on image + mask. Its hypercolumn fuses four
   stages with Conv-Upsample blocks summed at the resolution of the first stage (App. A).
-- ``CanonicalMapHead`` = Phi: fused features -> per-pixel ``kappa`` on the unit sphere S^2.
+- ``CanonicalMapHead`` = Phi: fused features (optionally with the image's global context)
+  -> per-pixel ``kappa`` on the unit sphere S^2.
 - ``GlobalHeads``: pooled features -> shape code ``alpha`` (D), texture code ``beta`` (D'),
   rotation ``R`` via the 6D representation of Zhou et al. (2019).
 - ``BasisMLP`` = B(kappa): per-point MLP giving the mean shape and D basis vectors, so that
@@ -118,8 +119,17 @@ class CanonicalMapHead(nn.Module):
     def __init__(self, in_channels: int = 32, hidden: int = 32, context_features: int | None = None):
         super().__init__()
         self.net = nn.Sequential(_conv_block(in_channels, hidden), nn.Conv2d(hidden, 3, 1))
-        self.context = None if context_features is None else nn.Linear(context_features, in_channels)
-        self.position = None if context_features is None else nn.Conv2d(2, in_channels, 1)
+        self.context, self.position = None, None
+        if context_features is not None:
+            # Zero-initialised, and built without drawing from the global RNG: at step 0 the
+            # head computes App. A's function and every other network starts from the same
+            # weights as without the context, so the option alone is what a comparison sees.
+            with torch.random.fork_rng(devices=[]):  # the constructors' random draws are discarded
+                self.context = nn.Linear(context_features, in_channels)
+                self.position = nn.Conv2d(2, in_channels, 1)
+            for layer in (self.context, self.position):
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
     def forward(self, fused: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
         """(B, Cf, H', W') [, context (B, F)] -> kappa (B, 3, H', W') with |kappa| = 1 at every pixel."""
@@ -132,7 +142,8 @@ class CanonicalMapHead(nn.Module):
                                  f"got {tuple(context.shape)}")
             ys = torch.linspace(-1, 1, Hp, device=fused.device, dtype=fused.dtype)
             xs = torch.linspace(-1, 1, Wp, device=fused.device, dtype=fused.dtype)
-            grid = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))[None]  # (1, 2, H', W'): (y, x) in [-1, 1]
+            yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+            grid = torch.stack([xx, yy])[None]  # (1, 2, H', W'): (x, y) in [-1, 1], x right, y down
             fused = fused + self.context(context)[:, :, None, None] + self.position(grid)
         return F.normalize(self.net(fused), dim=1, eps=1e-8)
 
@@ -166,7 +177,10 @@ class GlobalHeads(nn.Module):
 
     def forward(self, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(B, F) -> alpha (B, D), beta (B, D'), R (B, 3, 3) with det +1."""
-        h = self.trunk(pooled)
+        return self.from_hidden(self.trunk(pooled))
+
+    def from_hidden(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The same from the shared hidden layer ``h = trunk(pooled)`` (B, hidden)."""
         return self.alpha(h), self.beta(h), rotation_6d_to_matrix(self.rotation(h))
 
 

@@ -202,28 +202,43 @@ def test_bad_inputs_raise_named_errors(sphere_scene):
         C3DMConfig(image_size=40)
 
 
-def test_phi_context_makes_kappa_depend_on_the_global_vector_and_round_trips(tmp_path, sphere_scene):
-    """With ``phi_context`` the canonical map of an image changes when only the global context
-    changes (here: the heads' trunk), stays on S^2, and the model saves and loads."""
+def test_phi_context_starts_as_app_a_then_reads_the_global_vector_and_the_position(tmp_path, sphere_scene):
+    """``phi_context``: zero-initialised, so at first the same function as App. A's head with the
+    same other weights; once its layers are non-zero, kappa depends on the heads' hidden vector
+    (which App. A's Phi ignores) and on the pixel position. Saves and loads."""
     images, masks = sphere_scene["images"], sphere_scene["masks"]
     plain, model = tiny_model(), tiny_model(phi_context=True)
     assert plain.phi.context is None and model.phi.context.in_features == model.config.head_hidden
-    out = model(images, masks)
-    assert torch.allclose(out.kappa.norm(dim=1), torch.ones(()), atol=1e-5)
-    with torch.no_grad():
-        model.heads.trunk[0].bias.add_(1.0)  # moves the context vector, not the fused map
-        moved = model(images, masks).kappa
-        model.heads.trunk[0].bias.sub_(1.0)
-    assert (moved - out.kappa).abs().max() > 1e-3
+    assert torch.equal(plain(images, masks).points, model(images, masks).points)
+
+    def build(context=False, randomise=None, shift_hidden=False):
+        net = tiny_model(phi_context=context)
+        with torch.no_grad():
+            if randomise:
+                layer = getattr(net.phi, randomise)
+                layer.weight.copy_(torch.randn(layer.weight.shape, generator=torch.Generator().manual_seed(0)))
+            if shift_hidden:
+                net.heads.trunk[0].bias.add_(1.0)  # moves the hidden vector only
+        return net
+
+    kappa = lambda net: net(images, masks).kappa
+    assert torch.equal(kappa(build(shift_hidden=True)), kappa(plain))  # App. A's Phi ignores it
+    for name in ("context", "position"):
+        reading = build(True, name)
+        assert torch.allclose(kappa(reading).norm(dim=1), torch.ones(()), atol=1e-5)
+        assert (kappa(reading) - kappa(plain)).abs().max() > 1e-3, name
+    assert (kappa(build(True, "context", shift_hidden=True)) - kappa(build(True, "context"))).abs().max() > 1e-3
     path = tmp_path / "context.pt"
-    model.save(path)
+    reading.save(path)
     loaded = C3DM.load(path)
     assert loaded.config.phi_context is True
-    assert torch.equal(loaded.reconstruct(images, masks).kappa, model.reconstruct(images, masks).kappa)
+    assert torch.equal(loaded.reconstruct(images, masks).kappa, reading.reconstruct(images, masks).kappa)
     with pytest.raises(ValueError, match="context"):
         model.phi(torch.zeros(1, 8, 16, 16))
     with pytest.raises(ValueError, match="context must have shape"):
         model.phi(torch.zeros(1, 8, 16, 16), torch.zeros(1, 5))
+    with pytest.raises(ValueError, match="phi_context must be True or False"):
+        C3DMConfig(phi_context="no")
 
 
 def test_files_from_before_sphere_residual_load_without_it():
@@ -231,5 +246,7 @@ def test_files_from_before_sphere_residual_load_without_it():
     blob = {"config": dataclasses.asdict(model.config), "state_dict": model.state_dict()}
     assert C3DM.from_blob(blob).config.sphere_residual is True  # the default, as saved
     del blob["config"]["sphere_residual"]  # the format written before the field existed
+    del blob["config"]["phi_context"]  # likewise (App. A's head)
     old = C3DM.from_blob(blob)
     assert old.config.sphere_residual is False and not old.B.sphere_residual
+    assert old.config.phi_context is False and old.phi.context is None

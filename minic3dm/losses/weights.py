@@ -47,8 +47,11 @@ class LossWeights:
         percep_into_phi: whether the min-k loss trains Phi. Paper: True (every loss is
             backpropagated). Ours, False: that term reads B at the detached canonical map, so
             it moves the surface, the shape codes and the poses rather than the
-            correspondences (Phi still feels it through the translation, which Eq. 5 / 16
-            solves from the whole map). Measured in ``benchmarks/RESULTS.md`` (session 9).
+            correspondences. Phi still feels it through the translation, which Eq. (5) / App.
+            C Eq. (17) solves from the whole map, and, with ``C3DMConfig.phi_context``,
+            through the heads' hidden vector that Phi then reads. Costs a second pass of B
+            per step. Measured with the car's other settings in ``benchmarks/RESULTS.md``,
+            session 9.
         percep_pixels: mask pixels sampled per reference image for the min-k loss
             (``min_k_perceptual_loss``'s ``n_pixels``; None: all). Ours: 256, an unbiased
             estimate of the paper's mean over the mask at a fraction of the cost.
