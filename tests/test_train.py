@@ -126,6 +126,22 @@ def test_min_k_term_kept_out_of_phi_has_the_same_value_and_no_gradient_into_phi(
         LossWeights(percep_into_phi=0)
 
 
+def test_the_car_setting_trains_its_context_layers_and_resumes_exactly(car, tmp_path):
+    """bench_c3dm's car setting (raw colours, the min-k loss out of Phi, Phi context) through
+    the loop: finite losses, the zero-initialised context layers move, resume is exact."""
+    model = C3DMConfig(D=5, image_size=32, camera_model="perspective", phi_context=True,
+                       intrinsics=tuple(map(tuple, car.data[0]["intrinsics"].tolist())), **TINY)
+    weights = LossWeights(w_percep=1.0, percep_into_phi=False, mask_samples=100, percep_pixels=None)
+    config = lambda steps, path: tiny_config(car.data, 5, max_steps=steps, model=model, weights=weights,
+                                             features="photometric", checkpoint_path=str(path))
+    straight = train_c3dm(car.data, car.teacher, config(4, tmp_path / "a.pt"))
+    assert all(math.isfinite(h["total"]) and h["percep"] > 0 for h in straight.history)
+    assert straight.phi.context.weight.abs().max() > 0 and straight.phi.position.weight.abs().max() > 0
+    train_c3dm(car.data, car.teacher, config(2, tmp_path / "b.pt"))
+    resumed = train_c3dm(car.data, car.teacher, config(4, tmp_path / "b.pt"))
+    assert resumed.history == straight.history
+
+
 def test_same_seed_same_numbers_and_resume_continues_exactly(car, tmp_path):
     straight = train_c3dm(car.data, car.teacher, tiny_config(car.data, 5, max_steps=6,
                                                              checkpoint_path=str(tmp_path / "a.pt")))
