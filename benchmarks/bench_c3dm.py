@@ -74,8 +74,8 @@ TEST_SEED = 7
 # Cars, ours (session 9): the plain photometric comparison in the appearance losses, the min-k
 # loss kept out of Phi (``LossWeights.percep_into_phi``) and Phi given the image's context
 # (``C3DMConfig.phi_context``). Measured at 1500 steps, seeds 0 / 1 / 2, d_depth (template at
-# pred R): 0.323 (0.277) / 0.624 (0.582) / 0.339 (0.296) against 0.371 (0.285) / 0.633 (0.562) /
-# 0.361 (0.282) without the three; see RESULTS.md, session 9, for each one alone.
+# pred R): 0.337 (0.277) / 0.611 (0.581) / 0.327 (0.272) against 0.371 (0.285) / 0.633 (0.562) /
+# 0.361 (0.282) without the three; RESULTS.md, session 9, adds them one at a time.
 CATEGORY_WEIGHTS = {"car": {"w_percep": 1.0, "percep_into_phi": False}, "face": {"w_mask": 1.0}}
 CATEGORY_FEATURES = {"car": "photometric", "face": "filterbank"}
 CATEGORY_MODEL = {"car": {"phi_context": True}, "face": {}}  # C3DMConfig fields beyond the defaults
