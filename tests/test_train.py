@@ -12,19 +12,17 @@ import torch
 from data_synth import get_category, make_dataset, view_rotation
 from minic3dm.features import FilterBankFeatures
 from minic3dm.losses import LossWeights, texture_loss
-from minic3dm.model import C3DMConfig, CameraSpec
+from minic3dm.model import CameraSpec
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo
 from minic3dm.sampling import (BatchSampler, FreshPools, allowed_pairs, azimuths, check_samples, collate, fresh_pool,
                                fresh_seed, inverse_propensity_weights, synthetic_source, up_axis)
-from minic3dm.train import TrainConfig, loss_terms, train_c3dm
+from minic3dm.train import TrainConfig, default_model_config, loss_terms, train_c3dm
 
 TINY = dict(widths=(8, 16, 16, 16), fused_channels=8, head_hidden=16, mlp_hidden=16, D_beta=4)
 
 
 def tiny_config(data, D, **overrides):
-    sample = data[0]
-    model = C3DMConfig(D=D, image_size=32, camera_model=sample["camera"],
-                       intrinsics=tuple(map(tuple, sample["intrinsics"].tolist())), **TINY)
+    model = default_model_config(data[0], D, **TINY)
     settings = dict(batch_size=4, max_steps=4, lr=1e-3, lr_schedule="constant", seed=0, model=model, progress=False,
                     weights=LossWeights(mask_samples=100, percep_pixels=None))
     return TrainConfig(**{**settings, **overrides})
@@ -129,8 +127,7 @@ def test_min_k_term_kept_out_of_phi_has_the_same_value_and_no_gradient_into_phi(
 def test_the_car_setting_trains_its_context_layers_and_resumes_exactly(car, tmp_path):
     """bench_c3dm's car setting (raw colours, the min-k loss out of Phi, Phi context) through
     the loop: finite losses, the zero-initialised context layers move, resume is exact."""
-    model = C3DMConfig(D=5, image_size=32, camera_model="perspective", phi_context=True,
-                       intrinsics=tuple(map(tuple, car.data[0]["intrinsics"].tolist())), **TINY)
+    model = default_model_config(car.data[0], 5, phi_context=True, **TINY)
     weights = LossWeights(w_percep=1.0, percep_into_phi=False, mask_samples=100, percep_pixels=None)
     config = lambda steps, path: tiny_config(car.data, 5, max_steps=steps, model=model, weights=weights,
                                              features="photometric", checkpoint_path=str(path))
