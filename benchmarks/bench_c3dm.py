@@ -6,8 +6,8 @@ Setting (per category, per seed):
 2. Teacher: ``minic3dm.teacher.fit_teacher`` (C3DPO) on the training keypoints only (orthographic: image-plane units from
    ``unproject_orthographic``; perspective: pixels and K), ``n_basis`` = ``--n-basis``
    (default ``minic3dm.teacher.teacher_basis``).
-3. C3DM: the category's settings (``CATEGORY_WEIGHTS``, ``CATEGORY_FEATURES``,
-   ``CATEGORY_MODEL``), ``train_c3dm`` for ``--minutes`` of wall-clock training (rendering, teacher fit and
+3. C3DM: the category's settings (``minic3dm.presets``: loss weights, features, networks),
+   ``train_c3dm`` for ``--minutes`` of wall-clock training (rendering, teacher fit and
    evaluation not counted; ``--steps`` trains a fixed number of steps instead, which makes
    ablations comparable on a shared machine), fresh samples on by default (``--fresh-pool``; 0 trains on the
    fixed training set); the pools' teacher targets come from ``teacher.predict`` with
@@ -57,42 +57,13 @@ from minic3dm.evaluate import (c3dm_predictions, canonical_map_error, d_depth, f
 from minic3dm.geometry import rotation_angle  # noqa: E402
 from minic3dm.io import write_text  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
+from minic3dm.presets import CATEGORY_FEATURES, CATEGORY_WEIGHTS, category_setup  # noqa: E402
 from minic3dm.teacher import fit_teacher, teacher_basis  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
-from minic3dm.train import TrainConfig, default_model_config, train_c3dm  # noqa: E402
+from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
 
 SECTION = "## C3DM: {category}"
 TEST_SEED = 7
-# App. F: the mask loss for faces, not cars. Cars: w_percep 1 instead of App. F's 0.1, and w_R,
-# w_emb_align at 1 (App. F's grid {1, 10}). Measured on car seed 0 (1500 steps, D = 3 teacher,
-# sphere residual; d_depth / template at pred R / kappa err / rot err): w_R = w_emb_align = 10,
-# w_percep 0.1: 0.474 / 0.391 / 21.5 / 15.7; emb-align 1: 0.439 / 0.370 / 21.2 / 14.8; + percep 1:
-# 0.411 / 0.306 / 17.3 / 11.6; emb-align 1 + w_R 1: 0.389 / 0.282 / 19.2 / 11.7; all three (the
-# choice): 0.361 / 0.296 / 19.0 / 12.7. Faces keep App. F (percep 1 at 1200 steps: 0.278 / 0.310 /
-# 9.3 deg against 0.281 / 0.303 / 9.6 with 0.1).
-#
-# Cars, ours (session 9): the plain photometric comparison in the appearance losses, the min-k
-# loss kept out of Phi (``LossWeights.percep_into_phi``) and Phi given the image's context
-# (``C3DMConfig.phi_context``). Measured at 1500 steps, seeds 0 / 1 / 2, d_depth (template at
-# pred R): 0.337 (0.277) / 0.611 (0.581) / 0.327 (0.272) against 0.371 (0.285) / 0.633 (0.562) /
-# 0.361 (0.282) without the three; RESULTS.md, session 9, adds them one at a time.
-CATEGORY_WEIGHTS = {"car": {"w_percep": 1.0, "percep_into_phi": False}, "face": {"w_mask": 1.0}}
-CATEGORY_FEATURES = {"car": "photometric", "face": "filterbank"}
-CATEGORY_MODEL = {"car": {"phi_context": True}, "face": {}}  # C3DMConfig fields beyond the defaults
-
-
-def category_setup(name: str, sample: dict, teacher) -> dict:
-    """The category's ``TrainConfig`` fields besides the weights: ``features`` and ``model``.
-
-    Args:
-        name: category name (unlisted ones get the filter bank and the default networks).
-        sample: one sample of the training data; teacher: its ``fit_teacher`` result (D).
-    """
-    D = int(teacher.basis.shape[0]) - 1
-    return {"features": CATEGORY_FEATURES.get(name, "filterbank"),
-            "model": default_model_config(sample, D, **CATEGORY_MODEL.get(name, {}))}
-
-
 ABLATIONS = {
     "no repro": ("weights", {"w_repro": 0.0}),
     "no percep": ("weights", {"w_percep": 0.0}),

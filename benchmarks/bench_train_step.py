@@ -22,9 +22,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 
-from bench_c3dm import CATEGORY_WEIGHTS, benchmark_teacher, category_setup  # noqa: E402
+from bench_c3dm import benchmark_teacher  # noqa: E402
 from data_synth import get_category, make_dataset  # noqa: E402
-from minic3dm.losses import LossWeights  # noqa: E402
+from minic3dm.presets import CATEGORY_WEIGHTS, category_setup, category_weights  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
 from minic3dm.teacher import teacher_basis  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
@@ -47,7 +47,7 @@ def main():
     category = get_category(args.category)
     train = make_dataset(category, args.n_train, seed=1000 + args.seed, image_size=64, progress=False)
     teacher = benchmark_teacher(train, teacher_basis(category), args.seed)
-    config = TrainConfig(max_steps=args.steps, seed=args.seed, weights=LossWeights(**CATEGORY_WEIGHTS[args.category]),
+    config = TrainConfig(max_steps=args.steps, seed=args.seed, weights=category_weights(args.category),
                          fresh_pool=args.fresh_pool, fresh_every=args.fresh_every, progress=False,
                          **category_setup(args.category, train[0], teacher))
     start = time.monotonic()

@@ -54,7 +54,7 @@ from data_synth import get_category, make_dataset  # noqa: E402
 from data_synth.raster import rasterize  # noqa: E402
 from minic3dm.evaluate import (c3dm_predictions, d_depth, fill_missing, fit_kappa_alignment,  # noqa: E402
                                teacher_frame, template_depth)
-from minic3dm.losses import LossWeights  # noqa: E402
+from minic3dm import presets  # noqa: E402
 from minic3dm.model import C3DM  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
 from minic3dm.teacher import teacher_basis  # noqa: E402
@@ -156,7 +156,7 @@ def breakdown(model, category, teacher, train, test) -> tuple[dict[str, float], 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--category", choices=sorted(bench_c3dm.CATEGORY_WEIGHTS), default="car")
+    parser.add_argument("--category", choices=sorted(presets.CATEGORY_WEIGHTS), default="car")
     parser.add_argument("--steps", type=int, default=1500)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
@@ -173,8 +173,8 @@ def main():
         model = C3DM.load(args.model)
     else:
         config = TrainConfig(max_steps=args.steps, seed=args.seed, fresh_pool=200, fresh_every=40, progress=False,
-                             weights=LossWeights(**bench_c3dm.CATEGORY_WEIGHTS[args.category]),
-                             **bench_c3dm.category_setup(args.category, train[0], teacher))
+                             weights=presets.category_weights(args.category),
+                             **presets.category_setup(args.category, train[0], teacher))
         model = train_c3dm(train, teacher, config, fresh_source=synthetic_source(category, image_size=64))
 
     rows, silhouettes = breakdown(model, category, teacher, train, test)

@@ -48,7 +48,8 @@ from tqdm.auto import tqdm  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without installing
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_c3dm import CATEGORY_WEIGHTS, category_setup, write_section  # noqa: E402
+from bench_c3dm import write_section  # noqa: E402
+from minic3dm.presets import CATEGORY_WEIGHTS, category_setup  # noqa: E402
 from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.evaluate import (ICPSettings, align_for_pcl, c3dm_clouds, c3dm_predictions,  # noqa: E402
                                canonical_map_error, chamfer, d_depth, fit_kappa_alignment, fscore_curve, gt_cloud,
@@ -107,10 +108,9 @@ QUICK = Settings(n_train=40, n_test=2, steps=2, fresh_pool=10, fresh_every=2, te
 
 
 def category_weights(name: str) -> dict:
-    """bench_c3dm's tuned weights where it has them; otherwise App. F (mask loss for birds, faces).
-
-    (Features and networks likewise come from ``bench_c3dm.category_setup``.)"""
-    return dict(CATEGORY_WEIGHTS.get(name, {"w_mask": 1.0} if name in ("bird", "face") else {}))
+    """The category's weights from ``minic3dm.presets`` (features and networks likewise come
+    from ``presets.category_setup``)."""
+    return dict(CATEGORY_WEIGHTS.get(name, {}))
 
 
 def variant_weights(name: str, variant: str) -> LossWeights:

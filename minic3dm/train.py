@@ -73,7 +73,7 @@ class TrainConfig:
         features: ``"filterbank"`` (the download-free perceptual features) or
             ``"photometric"`` (raw colours) for the appearance losses. The filter bank won
             on faces, raw colours on cars (``benchmarks/RESULTS.md``; the benchmark picks
-            per category, ``bench_c3dm.CATEGORY_FEATURES``).
+            per category, ``minic3dm.presets``).
         inverse_propensity: sample by the inverse azimuth propensity (App. A); False: uniform.
         azimuth_bins: bins of the azimuth histogram. App. A: 16.
         fresh_pool: samples rendered by the ``fresh_source`` per refresh (0: train on

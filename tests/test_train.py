@@ -125,7 +125,7 @@ def test_min_k_term_kept_out_of_phi_has_the_same_value_and_no_gradient_into_phi(
 
 
 def test_the_car_setting_trains_its_context_layers_and_resumes_exactly(car, tmp_path):
-    """bench_c3dm's car setting (raw colours, the min-k loss out of Phi, Phi context) through
+    """The car setting of ``minic3dm.presets`` (raw colours, the min-k loss out of Phi, Phi context) through
     the loop: finite losses, the zero-initialised context layers move, resume is exact."""
     model = default_model_config(car.data[0], 5, phi_context=True, **TINY)
     weights = LossWeights(w_percep=1.0, percep_into_phi=False, mask_samples=100, percep_pixels=None)

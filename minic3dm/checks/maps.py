@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from scipy import stats
 
 from minic3dm import geometry, losses
-from minic3dm.checks._harness import CheckFailed, accepts, as_tensor, call, compare, require
+from minic3dm.checks._harness import accepts, as_tensor, call, compare, require
 
 
 def check_min_k_mean(fn) -> str:
