@@ -82,7 +82,7 @@ def applies(variant: str, name: str) -> bool:
     if variant == "no mask":
         return bool(CATEGORY_WEIGHTS[name].get("w_mask"))
     kind, change = ABLATIONS[variant]
-    return kind != "features" or change != CATEGORY_FEATURES.get(name, "filterbank")
+    return kind != "features" or change != CATEGORY_FEATURES[name]
 
 
 def benchmark_teacher(train, n_basis: int, seed: int, predict_refine_steps: int = 100):

@@ -49,7 +49,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_c3dm import write_section  # noqa: E402
-from minic3dm.presets import CATEGORY_WEIGHTS, category_setup  # noqa: E402
 from data_synth import get_category, make_dataset  # noqa: E402
 from minic3dm.evaluate import (ICPSettings, align_for_pcl, c3dm_clouds, c3dm_predictions,  # noqa: E402
                                canonical_map_error, chamfer, d_depth, fit_kappa_alignment, fscore_curve, gt_cloud,
@@ -57,6 +56,7 @@ from minic3dm.evaluate import (ICPSettings, align_for_pcl, c3dm_clouds, c3dm_pre
 from minic3dm.io import save_figure  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.nrsfm.c3dpo import C3DPOConfig  # noqa: E402
+from minic3dm.presets import category_setup, category_weights  # noqa: E402
 from minic3dm.sampling import synthetic_source  # noqa: E402
 from minic3dm.teacher import fit_teacher as fit_c3dpo_teacher, lift, teacher_basis  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
@@ -107,14 +107,9 @@ QUICK = Settings(n_train=40, n_test=2, steps=2, fresh_pool=10, fresh_every=2, te
                  icp=ICPSettings(n_coarse=50, coarse_iter=2, n_refine=1, n_fine=100, max_iter=5))
 
 
-def category_weights(name: str) -> dict:
-    """The category's weights from ``minic3dm.presets`` (features and networks likewise come
-    from ``presets.category_setup``)."""
-    return dict(CATEGORY_WEIGHTS.get(name, {}))
-
-
 def variant_weights(name: str, variant: str) -> LossWeights:
-    w = LossWeights(**category_weights(name))
+    """The category's weights (``minic3dm.presets``) with the variant's loss switched off."""
+    w = category_weights(name)
     if variant == "no repro":
         return dataclasses.replace(w, w_repro=0.0)
     if variant == "no basis":

@@ -9,7 +9,8 @@ What it does (each step shows a progress bar):
 2. Teacher. Fits C3DPO (``minic3dm.teacher.fit_teacher``) on the training keypoints (Sec. 3.2).
 3. C3DM. Trains ``minic3dm.train.train_c3dm`` for ``--minutes`` of wall-clock time (or
    ``--steps`` steps) with the category's loss weights, features and networks from
-   ``minic3dm.presets`` (your own data: the ``TrainConfig`` defaults).
+   ``minic3dm.presets`` (your own data: the ``TrainConfig`` defaults), on the fixed training
+   set (the presets were measured with fresh samples rendered during training).
 4. Evaluation on the held-out images, against the renderer's ground truth (user data: only
    where ``ground_truth.npz`` exists): ``d_depth`` (orthographic cameras: best of z / -z),
    canonical-map error (degrees, after the orthogonal alignment fitted on training images)
@@ -300,9 +301,9 @@ def main(argv=None) -> dict:
         n_basis = args.n_basis or teacher_basis(category)
     print(f"data: {len(train)} training and {len(test)} held-out images, {train[0]['camera']} camera", flush=True)
     teacher = fit_demo_teacher(train, n_basis, args.seed, args.teacher_steps)
-    name = None if args.data is not None else args.category
+    preset = None if args.data is not None else args.category
     config = TrainConfig(max_steps=args.steps, max_minutes=None if args.steps else args.minutes, seed=args.seed,
-                         weights=category_weights(name), **category_setup(name, train[0], teacher),
+                         weights=category_weights(preset), **category_setup(preset, train[0], teacher),
                          device=args.device, fresh_pool=0, progress=True)
     model = train_c3dm(train, teacher, config)
     pred = predict(model, test)

@@ -1,14 +1,17 @@
 """Per-category C3DM training settings: the loss weights, features and networks measured best.
 
-The paper tunes its loss weights per dataset (App. F: the mask loss for some categories, the
-others' weights picked from {1, 10}); this module holds our equivalent for the synthetic
-categories, so that the demo, the benchmarks and a learner's own runs train each category the
-same way. Every entry was measured by ``benchmarks/bench_c3dm.py`` (``benchmarks/RESULTS.md``,
-section "C3DM: issue 4 targets"); a category that is not listed gets the library defaults
+The paper tunes its loss weights per dataset (App. F: the mask loss for some categories,
+``w_R`` and ``w_emb_align`` picked from {1, 10}); this module holds our equivalent for the
+synthetic categories, so that the demo, the benchmarks and a learner's own runs train each
+category the same way. The car and face entries were measured with ``benchmarks/bench_c3dm.py``'s
+data and evaluation (``benchmarks/RESULTS.md``, section "C3DM: issue 4 targets"), with fresh
+samples; bird follows App. F, untested. A category that is not listed gets the library defaults
 (``LossWeights()``, the filter-bank features, ``C3DMConfig``'s networks).
 
-- ``face`` (orthographic): App. F, with the mask loss on. The filter bank beat raw colours.
-- ``bird``: App. F, with the mask loss on (not tuned further).
+- ``face`` (orthographic): App. F, with the mask loss on. The filter bank beat raw colours;
+  ``w_percep`` 1 instead of 0.1 changed little (1200 steps, d_depth / template at the predicted
+  R / kappa error: 0.278 / 0.310 / 9.3 deg against 0.281 / 0.303 / 9.6), so App. F's 0.1 stays.
+- ``bird``: App. F, with the mask loss on (not tuned).
 - ``car`` (perspective): ``w_percep`` 1 instead of App. F's 0.1, and ``w_R``, ``w_emb_align`` at the
   defaults' 1 (App. F's grid {1, 10}); the mask loss off. Car seed 0, 1500 steps (d_depth / template at the
   predicted R / kappa error / rotation error): App. F's ``w_R = w_emb_align = 10``, ``w_percep``

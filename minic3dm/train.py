@@ -72,8 +72,8 @@ class TrainConfig:
             term off. ``weights.k`` is the k of the min-k loss (App. A: 6).
         features: ``"filterbank"`` (the download-free perceptual features) or
             ``"photometric"`` (raw colours) for the appearance losses. The filter bank won
-            on faces, raw colours on cars (``benchmarks/RESULTS.md``; the benchmark picks
-            per category, ``minic3dm.presets``).
+            on faces, raw colours on cars (``benchmarks/RESULTS.md``; the benchmarks and the demo
+            pick per category with ``minic3dm.presets``).
         inverse_propensity: sample by the inverse azimuth propensity (App. A); False: uniform.
         azimuth_bins: bins of the azimuth histogram. App. A: 16.
         fresh_pool: samples rendered by the ``fresh_source`` per refresh (0: train on

@@ -11,6 +11,8 @@ import trimesh
 from PIL import Image
 
 from minic3dm import demo
+from minic3dm.losses import LossWeights
+from minic3dm.presets import category_weights
 from minic3dm.userdata import load_user_dataset, save_user_dataset
 
 SMALL = ["--n-train", "16", "--n-test", "2", "--image-size", "32", "--steps", "2", "--teacher-steps", "10"]
@@ -37,10 +39,20 @@ def check_outputs(out, test, promised):
     return json.loads((out / "metrics.json").read_text())
 
 
-def test_demo_end_to_end_on_rendered_data(tmp_path, capsys):
+def trained_configs(monkeypatch) -> list:
+    """Records the TrainConfig of each ``train_c3dm`` call the demo makes."""
+    configs, train = [], demo.train_c3dm
+    monkeypatch.setattr(demo, "train_c3dm", lambda data, teacher, config: configs.append(config) or train(
+        data, teacher, config))
+    return configs
+
+
+def test_demo_end_to_end_on_rendered_data(tmp_path, capsys, monkeypatch):
     torch.set_num_threads(1)
     out = tmp_path / "out"
+    configs = trained_configs(monkeypatch)
     result = demo.main(SMALL + ["--category", "face", "--out", str(out)])
+    assert [c.weights for c in configs] == [category_weights("face")]  # the face preset: mask loss on
     _, test = demo.synthetic_data("face", 16, 2, 32, seed=0)  # the same held-out images again
     metrics = check_outputs(out, test, result["files"])
     rows = {r["method"]: r for r in metrics["rows"]}
@@ -54,14 +66,17 @@ def test_demo_end_to_end_on_rendered_data(tmp_path, capsys):
     assert (out / "results.md").read_text().startswith("| method |")
 
 
-def test_demo_on_a_dataset_folder(tmp_path):
+def test_demo_on_a_dataset_folder(tmp_path, monkeypatch):
     torch.set_num_threads(1)
+    configs = trained_configs(monkeypatch)
     from data_synth import make_dataset
 
     save_user_dataset(make_dataset("car", 14, seed=3, image_size=32, n_instances=7), tmp_path / "cars",
                       ground_truth=False)
     out = tmp_path / "out"
     result = demo.main(SMALL + ["--data", str(tmp_path / "cars"), "--out", str(out), "--n-basis", "3"])
+    (config,) = configs  # own data: the library defaults, not the car preset
+    assert config.weights == LossWeights() and config.features == "filterbank" and not config.model.phi_context
     _, test = load_user_dataset(tmp_path / "cars").split(0.2, seed=0)
     metrics = check_outputs(out, test, result["files"])
     assert metrics["rows"] == [{"method": "C3DM"}]  # no ground truth, no metrics

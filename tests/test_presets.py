@@ -1,4 +1,5 @@
-"""minic3dm.presets: each category's training settings are valid and reach the model."""
+"""minic3dm.presets: each category's training settings build a valid TrainConfig; the car and face
+ones are the measured settings; anything else gets the library defaults."""
 from types import SimpleNamespace
 
 import pytest
@@ -17,10 +18,13 @@ def car_sample():
     return make_dataset("car", 1, seed=0, image_size=32, progress=False)[0]
 
 
+def test_the_three_tables_list_the_same_categories():
+    assert set(CATEGORY_WEIGHTS) == set(CATEGORY_FEATURES) == set(CATEGORY_MODEL)
+
+
 @pytest.mark.parametrize("name", sorted(CATEGORY_WEIGHTS))
 def test_every_preset_names_a_category_and_builds_a_valid_config(name, car_sample):
     get_category(name)
-    assert set(CATEGORY_WEIGHTS) == set(CATEGORY_FEATURES) == set(CATEGORY_MODEL)
     config = TrainConfig(weights=category_weights(name), **category_setup(name, car_sample, TEACHER_D3))
     assert config.model.D == 3
 
@@ -33,6 +37,7 @@ def test_the_car_preset_is_the_measured_setting(car_sample):
     assert setup["model"].phi_context and setup["model"].camera_model == "perspective"
     assert setup["model"].image_size == 32
     assert category_weights("face").w_mask == 1.0
+    assert category_setup("face", car_sample, TEACHER_D3)["features"] == "filterbank"
 
 
 @pytest.mark.parametrize("name", [None, "sphere"])

@@ -14,6 +14,7 @@ from minic3dm.features import FilterBankFeatures
 from minic3dm.losses import LossWeights, texture_loss
 from minic3dm.model import CameraSpec
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo
+from minic3dm.presets import CATEGORY_FEATURES, CATEGORY_MODEL, category_weights
 from minic3dm.sampling import (BatchSampler, FreshPools, allowed_pairs, azimuths, check_samples, collate, fresh_pool,
                                fresh_seed, inverse_propensity_weights, synthetic_source, up_axis)
 from minic3dm.train import TrainConfig, default_model_config, loss_terms, train_c3dm
@@ -127,10 +128,10 @@ def test_min_k_term_kept_out_of_phi_has_the_same_value_and_no_gradient_into_phi(
 def test_the_car_setting_trains_its_context_layers_and_resumes_exactly(car, tmp_path):
     """The car setting of ``minic3dm.presets`` (raw colours, the min-k loss out of Phi, Phi context) through
     the loop: finite losses, the zero-initialised context layers move, resume is exact."""
-    model = default_model_config(car.data[0], 5, phi_context=True, **TINY)
-    weights = LossWeights(w_percep=1.0, percep_into_phi=False, mask_samples=100, percep_pixels=None)
+    model = default_model_config(car.data[0], 5, **CATEGORY_MODEL["car"], **TINY)
+    weights = dataclasses.replace(category_weights("car"), mask_samples=100, percep_pixels=None)
     config = lambda steps, path: tiny_config(car.data, 5, max_steps=steps, model=model, weights=weights,
-                                             features="photometric", checkpoint_path=str(path))
+                                             features=CATEGORY_FEATURES["car"], checkpoint_path=str(path))
     straight = train_c3dm(car.data, car.teacher, config(4, tmp_path / "a.pt"))
     assert all(math.isfinite(h["total"]) and h["percep"] > 0 for h in straight.history)
     assert straight.phi.context.weight.abs().max() > 0 and straight.phi.position.weight.abs().max() > 0
