@@ -104,8 +104,8 @@ class C3DMConfig:
             point: this prior suits them more than it may suit real data; False gives App. A.
         phi_context: ours: Phi also reads the global heads' hidden vector and the pixel
             coordinates (``nets.CanonicalMapHead``; zero-initialised, so training starts from
-            App. A's head); False gives App. A's head. Measured with the car's other settings
-            in ``benchmarks/RESULTS.md``, session 9.
+            App. A's head); False gives App. A's head. On for cars (``minic3dm.presets``;
+            measured in ``benchmarks/RESULTS.md``, sessions 9-10).
     """
 
     D: int = 10

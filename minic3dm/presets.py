@@ -12,20 +12,20 @@ samples; bird follows App. F, untested. A category that is not listed gets the l
   ``w_percep`` 1 instead of 0.1 changed little (1200 steps, d_depth / template at the predicted
   R / kappa error: 0.278 / 0.310 / 9.3 deg against 0.281 / 0.303 / 9.6), so App. F's 0.1 stays.
 - ``bird``: App. F, with the mask loss on (not tuned).
-- ``car`` (perspective): ``w_percep`` 1 instead of App. F's 0.1, and ``w_R``, ``w_emb_align`` at the
-  defaults' 1 (App. F's grid {1, 10}); the mask loss off. Car seed 0, 1500 steps (d_depth / template at the
-  predicted R / kappa error / rotation error): App. F's ``w_R = w_emb_align = 10``, ``w_percep``
-  0.1: 0.474 / 0.391 / 21.5 / 15.7 deg; these weights: 0.361 / 0.296 / 19.0 / 12.7. Then (session
-  9) raw colours in the appearance losses, the min-k loss kept out of Phi
-  (``LossWeights.percep_into_phi``) and Phi given the image's context (``C3DMConfig.phi_context``),
-  seeds 0 / 1 / 2, d_depth 0.337 / 0.611 / 0.327 against 0.371 / 0.633 / 0.361 without the three.
+- ``car`` (perspective): ``w_percep`` 1 instead of App. F's 0.1, ``w_R`` and ``w_emb_align`` at
+  the defaults' 1 (App. F's grid {1, 10}), the mask loss off. Car seed 0, 1500 steps (d_depth /
+  template at the predicted R / kappa error / rotation error): App. F's ``w_R = w_emb_align =
+  10``, ``w_percep`` 0.1: 0.474 / 0.391 / 21.5 / 15.7 deg; these weights: 0.361 / 0.296 / 19.0 /
+  12.7. Then raw colours in the appearance losses and Phi given the image's context
+  (``C3DMConfig.phi_context``), seeds 0 / 1 / 2, 1500 steps: d_depth 0.331 / 0.623 / 0.318
+  against 0.371 / 0.633 / 0.361 without the two (sessions 9-10).
 """
 from __future__ import annotations
 
 from minic3dm.losses import LossWeights
 from minic3dm.train import default_model_config
 
-CATEGORY_WEIGHTS = {"car": {"w_percep": 1.0, "percep_into_phi": False},
+CATEGORY_WEIGHTS = {"car": {"w_percep": 1.0},
                     "face": {"w_mask": 1.0},
                     "bird": {"w_mask": 1.0}}
 """``LossWeights`` fields that differ from the defaults, per category."""

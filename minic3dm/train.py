@@ -47,7 +47,7 @@ from minic3dm.checkpoint import load_checkpoint, save_checkpoint
 from minic3dm.features import FilterBankFeatures, PhotometricFeatures
 from minic3dm.losses import (LossWeights, emb_align_loss, mask_loss, min_k_perceptual_loss, prior_loss,
                              ray_projection_loss, reprojection_loss, sample_sphere, texture_loss, total_loss)
-from minic3dm.model import C3DM, C3DMConfig, C3DMOutput, CameraSpec, basis_support
+from minic3dm.model import C3DM, C3DMConfig, C3DMOutput, CameraSpec
 from minic3dm.sampling import FreshPools, TrainingPool, allowed_pairs, check_samples, collate
 
 
@@ -159,9 +159,7 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
         terms["repro"] = (ray_projection_loss(out.X, out.R, masks, K, weights.eps_ray) if cam == "perspective"
                           else reprojection_loss(out.X, out.R, masks, K, weights.eps_repro)).loss
     if w["percep"]:
-        basis = out.basis if weights.percep_into_phi else model.B(
-            out.kappa.detach(), basis_support(masks, tuple(out.kappa.shape[-2:])))  # same values, no path to Phi
-        terms["percep"] = min_k_perceptual_loss(basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
+        terms["percep"] = min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
                                                 weights.k, weights.eps_percep, allowed, n_pixels=weights.percep_pixels,
                                                 generator=generator)
     if w["emb_align"]:

@@ -31,7 +31,7 @@ def test_every_preset_names_a_category_and_builds_a_valid_config(name, car_sampl
 
 def test_the_car_preset_is_the_measured_setting(car_sample):
     weights = category_weights("car")
-    assert weights.w_percep == 1.0 and weights.percep_into_phi is False and weights.w_mask == 0.0
+    assert weights.w_percep == 1.0 and weights.w_mask == 0.0
     setup = category_setup("car", car_sample, TEACHER_D3)
     assert setup["features"] == "photometric"
     assert setup["model"].phi_context and setup["model"].camera_model == "perspective"

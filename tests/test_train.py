@@ -97,36 +97,8 @@ def test_texture_loss_on_the_first_tex_images_of_the_batch(trained, car):
             LossWeights(tex_images=bad)
 
 
-def test_min_k_term_kept_out_of_phi_has_the_same_value_and_no_gradient_into_phi(trained, car):
-    """``percep_into_phi=False``: the min-k loss is the same number, and apart from the solved
-    translation (a function of the whole map, held fixed here) its gradient reaches B and the
-    heads but not Phi; with the paper's True it reaches Phi too."""
-    batch = collate(car.data, torch.arange(4), torch.device("cpu"))
-    only_percep = dict(w_pr=0.0, w_repro=0.0, w_percep=1.0, w_emb_align=0.0, w_mask=0.0, w_tex_photo=0.0,
-                       w_tex_percep=0.0, percep_pixels=None)
-    allowed = torch.ones(4, 4, dtype=torch.bool)
-
-    def percep(into_phi):
-        trained.zero_grad()
-        out = trained(batch["image"], batch["mask"], CameraSpec("perspective", batch["intrinsics"]))
-        out = dataclasses.replace(out, t=out.t.detach())
-        weights = LossWeights(**only_percep, percep_into_phi=into_phi)
-        value = loss_terms(trained, out, batch, None, None, None, weights, FilterBankFeatures(), allowed, None)["percep"]
-        value.backward()
-        grad_norm = lambda module: sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
-        return float(value.detach()), grad_norm(trained.phi), grad_norm(trained.B), grad_norm(trained.heads)
-
-    paper, ours = percep(True), percep(False)
-    assert ours[0] == pytest.approx(paper[0], rel=1e-6)
-    assert paper[1] > 0 and ours[1] == 0
-    assert ours[2] > 0 and ours[3] > 0
-    trained.zero_grad()
-    with pytest.raises(ValueError, match="percep_into_phi"):
-        LossWeights(percep_into_phi=0)
-
-
 def test_the_car_setting_trains_its_context_layers_and_resumes_exactly(car, tmp_path):
-    """The car setting of ``minic3dm.presets`` (raw colours, the min-k loss out of Phi, Phi context) through
+    """The car setting of ``minic3dm.presets`` (raw colours, Phi context, w_percep 1) through
     the loop: finite losses, the zero-initialised context layers move, resume is exact."""
     model = default_model_config(car.data[0], 5, **CATEGORY_MODEL["car"], **TINY)
     weights = dataclasses.replace(category_weights("car"), mask_samples=100, percep_pixels=None)

@@ -44,14 +44,6 @@ class LossWeights:
         eps_percep: threshold on feature differences, Eq. (12) and L_tex. Ours: 0.1.
         eps_photo: threshold on RGB differences in [0, 1], Eq. (11). Ours: 0.1.
         k: images kept per pixel by the min-k loss, Eq. (7). App. A: 6 (batch of 10).
-        percep_into_phi: whether the min-k loss trains Phi. Paper: True (every loss is
-            backpropagated). Ours, False: that term reads B at the detached canonical map, so
-            it moves the surface, the shape codes and the poses rather than the
-            correspondences. Phi still feels it through the translation, which Eq. (5) / App.
-            C Eq. (17) solves from the whole map, and, with ``C3DMConfig.phi_context``,
-            through the heads' hidden vector that Phi then reads. Costs a second pass of B
-            per step. Measured with the car's other settings in ``benchmarks/RESULTS.md``,
-            session 9.
         percep_pixels: mask pixels sampled per reference image for the min-k loss
             (``min_k_perceptual_loss``'s ``n_pixels``; None: all). Ours: 256, an unbiased
             estimate of the paper's mean over the mask at a fraction of the cost.
@@ -81,7 +73,6 @@ class LossWeights:
     eps_percep: float = 0.1
     eps_photo: float = 0.1
     k: int = 6
-    percep_into_phi: bool = True
     percep_pixels: int | None = 256
     tex_images: int | None = 4
     mask_radius: int = 2
@@ -98,8 +89,6 @@ class LossWeights:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if not (isinstance(self.k, int) and self.k >= 1):
             raise ValueError(f"k must be an int >= 1, got {self.k!r}")
-        if not isinstance(self.percep_into_phi, bool):
-            raise ValueError(f"percep_into_phi must be True or False, got {self.percep_into_phi!r}")
         if self.percep_pixels is not None and not (isinstance(self.percep_pixels, int) and self.percep_pixels >= 1):
             raise ValueError(f"percep_pixels must be None or an int >= 1, got {self.percep_pixels!r}")
         if self.tex_images is not None and not (isinstance(self.tex_images, int) and self.tex_images >= 1):
