@@ -27,10 +27,10 @@ What it does (each step shows a progress bar):
    ``ply/full_shape_<i>.ply`` (``FULL_SHAPE_POINTS`` points, colours from the texture model C),
    binary PLY files that MeshLab opens.
 
-Time: training takes ``--minutes`` (default 2.5) of wall clock; data, teacher, evaluation and
-figures take about 2.1 CPU-minutes more (measured: 6.4 min wall in all with 1 thread on a 2-core
-machine shared by other jobs, load average ~6; 3.6 min on 2 idle cores), plus about 0.6 min since
-the perspective teacher fits twice (``C3DPOConfig.mirror_start``).
+Time: training takes ``--minutes`` (default 2.5) of wall clock; data, teacher (it fits twice
+for perspective cameras, ``C3DPOConfig.mirror_start``), evaluation and figures add about 1.8
+minutes on 2 idle cores (measured: 4.3 min wall in all for the default car run,
+``benchmarks/RESULTS.md``, "Demo"); more on a busy machine.
 """
 from __future__ import annotations
 
