@@ -97,6 +97,24 @@ def test_texture_loss_on_the_first_tex_images_of_the_batch(trained, car):
             LossWeights(tex_images=bad)
 
 
+def test_min_k_term_trains_phi_b_and_the_heads(trained, car):
+    """The paper's min-k term (every loss is backpropagated): with the solved translation held
+    fixed, its gradient still reaches Phi (through kappa), B and the global heads."""
+    batch = collate(car.data, torch.arange(4), torch.device("cpu"))
+    weights = LossWeights(w_pr=0.0, w_repro=0.0, w_percep=1.0, w_emb_align=0.0, w_mask=0.0, w_tex_photo=0.0,
+                          w_tex_percep=0.0, percep_pixels=None)
+    trained.zero_grad()
+    out = trained(batch["image"], batch["mask"], CameraSpec("perspective", batch["intrinsics"]))
+    out = dataclasses.replace(out, t=out.t.detach())
+    terms = loss_terms(trained, out, batch, None, None, None, weights, FilterBankFeatures(),
+                       torch.ones(4, 4, dtype=torch.bool), None)
+    assert set(terms) == {"percep"}
+    terms["percep"].backward()
+    grad_norm = lambda module: sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+    assert grad_norm(trained.phi) > 0 and grad_norm(trained.B) > 0 and grad_norm(trained.heads) > 0
+    trained.zero_grad()
+
+
 def test_the_car_setting_trains_its_context_layers_and_resumes_exactly(car, tmp_path):
     """The car setting of ``minic3dm.presets`` (raw colours, Phi context, w_percep 1) through
     the loop: finite losses, the zero-initialised context layers move, resume is exact."""
