@@ -23,7 +23,7 @@ samples; bird follows App. F, untested. A category that is not listed gets the l
 from __future__ import annotations
 
 from minic3dm.losses import LossWeights
-from minic3dm.train import default_model_config
+from minic3dm.train import TrainConfig, default_model_config
 
 CATEGORY_WEIGHTS = {"car": {"w_percep": 1.0},
                     "face": {"w_mask": 1.0},
@@ -54,5 +54,5 @@ def category_setup(name: str | None, sample: dict, teacher) -> dict:
         ``{"features": str, "model": C3DMConfig}``, to pass on as ``TrainConfig(**setup, ...)``.
     """
     D = int(teacher.basis.shape[0]) - 1
-    return {"features": CATEGORY_FEATURES.get(name, "filterbank"),
+    return {"features": CATEGORY_FEATURES.get(name, TrainConfig.features),
             "model": default_model_config(sample, D, **CATEGORY_MODEL.get(name, {}))}
