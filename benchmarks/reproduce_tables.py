@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import tempfile
 import time
@@ -49,19 +50,22 @@ from data_synth import get_category  # noqa: E402
 from minic3dm import recipes  # noqa: E402
 from minic3dm.evaluate import ICPSettings, rigid_teacher  # noqa: E402
 from minic3dm.evaluate import protocol as P  # noqa: E402
-from minic3dm.io import save_figure  # noqa: E402
+from minic3dm.io import save_figure, write_text  # noqa: E402
 from minic3dm.nrsfm import C3DPOConfig  # noqa: E402
 from minic3dm.train import train_c3dm  # noqa: E402
-from results_page import provenance, write_section  # noqa: E402
+from results_page import commit, provenance, write_section  # noqa: E402
 
 SECTION = "## Paper Tables 1-2 and Figures 4-5 (benchmarks/reproduce_tables.py)"
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 VARIANTS = {"no repro": {"w_repro": 0.0}, "no basis": {"w_basis": 0.0}, "no percep": {"w_percep": 0.0},
-            "no emb-align": {"w_emb_align": 0.0}, "full": {}}
+            "no emb-align": {"w_emb_align": 0.0}, "no mask": {"w_mask": 0.0}, "full": {}}
+"""Table 1's rows (the paper's, plus "no mask" for the recipes that train the mask loss, Eq. 9)."""
 PAPER_TABLE1 = {  # Table 1 of the paper: Frei. Cars d_depth and d_pcl, Fl. Face d_pcl (other units)
     "no repro": (0.548, 0.247, 6.582), "no basis": (0.550, 0.462, 7.406), "no percep": (0.361, 0.141, 5.647),
     "no emb-align": (0.498, 0.186, 5.592), "full": (0.311, 0.123, 5.574),
     "interpolation through mesh": (0.596, 0.182, 13.721)}
+TABLES_JSON = "tables.json"
+"""With ``--results``: every job's rows, next to the results page (the course's notebooks load it)."""
 PAPER_TABLE2 = ("the paper's Table 2: Frei. Cars d_pcl / d_depth C3DM 0.12 / 0.31, CMR 0.20 / 0.50; "
                 "Fl. Face d_pcl C3DM 5.57, CMR 13.09")
 USER_BASELINES = (P.RIGID, P.HULL, P.ELLIPSOID)
@@ -106,6 +110,12 @@ def job_recipe(name: str, s: Settings) -> recipes.Recipe:
     return dataclasses.replace(recipes.get(name), steps=s.steps, **s.recipe)
 
 
+def variants(name: str) -> list[str]:
+    """The Table 1 rows of a category: "no mask" only where its recipe trains the mask loss."""
+    uses_mask = recipes.get(name).weights.w_mask > 0
+    return [v for v in VARIANTS if v != "no mask" or uses_mask]
+
+
 def train(recipe: recipes.Recipe, teacher, data, seed: int) -> tuple[object, dict]:
     """One run of the recipe under ``teacher``: (model, {"steps", "minutes"})."""
     config = recipe.train_config(data[0], teacher, seed=seed, progress=False)
@@ -135,8 +145,8 @@ def run_job(job: tuple[str, int, Settings]) -> dict:
         print(f"[{name} seed {seed}] {row_name}: {run['steps']} steps in {run['minutes']:.1f} min", flush=True)
         return {**P.score_model(model, run_held, row_name, outputs), **run}, outputs
 
-    for variant, change in VARIANTS.items():
-        out["table1"][variant], outputs = scored(recipe.with_weights(**change), teacher, variant)
+    for variant in variants(name):
+        out["table1"][variant], outputs = scored(recipe.with_weights(**VARIANTS[variant]), teacher, variant)
         if variant == "full":
             full_outputs = outputs
     rigid, _ = scored(recipe, rigid_teacher(teacher), P.RIGID)
@@ -155,6 +165,8 @@ def run_job(job: tuple[str, int, Settings]) -> dict:
 
 def paper_table1(name: str, variant: str) -> str:
     """The paper's Table 1 entry beside one of our rows: Frei. Cars for car, Fl. Face for face."""
+    if variant not in PAPER_TABLE1:
+        return "-"
     depth, pcl, face_pcl = PAPER_TABLE1[variant]
     return {"car": f"d_depth {depth:.3f}, d_pcl {pcl:.3f}", "face": f"d_pcl {face_pcl:.3f}"}.get(name, "-")
 
@@ -163,7 +175,7 @@ def table1(results: list[dict], s: Settings) -> str:
     lines = ["| category | variant | steps | d_depth | d_pcl | kappa err (deg) | paper (Frei. Cars / Fl. Face) |",
              "|---|---|---:|---:|---:|---:|---|"]
     for name in s.categories:
-        rows = P.mean_over_seeds([[{**r["table1"][v], "method": v} for v in VARIANTS] for r in results
+        rows = P.mean_over_seeds([[{**r["table1"][v], "method": v} for v in variants(name)] for r in results
                                   if r["category"] == name])
         for row in rows:
             lines.append(f"| {name} | {row['method']} ({row['seeds']} seeds) | {s.steps} | "
@@ -199,10 +211,10 @@ def targets(results: list[dict], s: Settings) -> list[str]:
         lines.append(f"- {name}: full C3DM beats every user-available baseline on d_depth and d_pcl on every seed: "
                      f"{verdict} ({compared - len(misses)} of {compared} comparisons"
                      + (f"; misses: {'; '.join(misses)})" if misses else ")"))
-        t1 = P.mean_over_seeds([[{**r["table1"][v], "method": v} for v in VARIANTS] for r in jobs])
+        t1 = P.mean_over_seeds([[{**r["table1"][v], "method": v} for v in variants(name)] for r in jobs])
         by = {row["method"]: row for row in t1}
         full = by["full"]["d_depth"][0]
-        worse = {v: by[v]["d_depth"][0] for v in VARIANTS if v != "full"}
+        worse = {v: by[v]["d_depth"][0] for v in variants(name) if v != "full"}
         not_worse = [f"{v} {d:.3f}" for v, d in worse.items() if not d > full]
         lines.append(f"- {name}: every ablation worse than full on mean d_depth (full {full:.3f}): "
                      + ("met" if not not_worse else f"NOT met for {', '.join(not_worse)}"))
@@ -273,6 +285,15 @@ def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minu
     return "\n".join(parts)
 
 
+def tables_json(results: list[dict], s: Settings, quick: bool) -> dict:
+    """What the course loads: how the rows were made (command, commit, settings) and every job's rows."""
+    return {"command": provenance("benchmarks/reproduce_tables.py", s.threads)[0].split("`")[1],
+            "commit": commit(), "quick": quick, "steps": s.steps, "seeds": list(s.seeds),
+            "categories": list(s.categories),
+            "jobs": [{"category": r["category"], "seed": r["seed"], "table1": r["table1"], "table2": r["table2"]}
+                     for r in results]}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="the same code path at smoke-test size (< 10 min)")
@@ -312,7 +333,9 @@ def main():
     print(text)
     if args.results:
         write_section(args.results, SECTION, text)
-        print(f"wrote the section to {args.results}")
+        tables = args.results.parent / TABLES_JSON
+        write_text(tables, json.dumps(tables_json(results, s, args.quick), indent=1) + "\n")
+        print(f"wrote the section to {args.results} and every row to {tables}")
 
 
 if __name__ == "__main__":
