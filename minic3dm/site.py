@@ -15,8 +15,8 @@ Notebooks run as the test command runs them (nbmake): a fresh kernel, working di
 notebook's folder; a failing cell stops the build. The kernels get one torch thread
 (``OMP_NUM_THREADS=1``) unless the environment sets ``OMP_NUM_THREADS``. Exercises stand out:
 the markdown cell with the ``**Exercise <id> (level, ~N min)**`` header is boxed and anchored
-at ``#exercise-<id>``, the solution cell shows the student's version (``minic3dm.course``'s
-stub) with the solution folded under it, and the check cell is labelled as the check. The site is built in a sibling folder
+at ``#exercise-<id>``, the solution cell shows the student's version (``exercises.student_version``)
+with the solution folded under it, and the check cell is labelled as the check. The site is built in a sibling folder
 and moved into place at the end, so a failed build leaves the previous site untouched.
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ import nbformat
 from markupsafe import Markup
 from nbclient.exceptions import CellExecutionError
 
-from minic3dm import course
+from minic3dm import exercises
 
 MARKER = ".minic3dm-site"
 EXERCISE_HEADER = re.compile(r"\*\*Exercise (\w+) \((core|stretch), ~(\d+) min\)\*\*")
@@ -167,7 +167,7 @@ def mark_exercises(nb) -> dict[str, str]:
     Returns:
         the exercise ids of ``nb`` found in markdown headers, each mapped to its anchor.
     """
-    stubs = course.student_version(nb).cells
+    stubs = exercises.student_version(nb).cells
     cells, anchors = [], {}
     for i, cell in enumerate(nb.cells):
         if cell.cell_type == "markdown":
@@ -179,10 +179,10 @@ def mark_exercises(nb) -> dict[str, str]:
                     cell.source = cell.source[start:]
                 cell.metadata["site"] = {"exercises": ids}
                 anchors.update({id_: f"exercise-{id_}" for id_ in ids})
-        elif course.check_cell_id(cell):
-            cell.metadata["site"] = {"check": course.check_cell_id(cell)}
+        elif exercises.check_cell_id(cell):
+            cell.metadata["site"] = {"check": exercises.check_cell_id(cell)}
         elif stubs[i].source != cell.source:
-            following = next((course.check_cell_id(c) for c in nb.cells[i + 1:] if course.check_cell_id(c)), None)
+            following = next((exercises.check_cell_id(c) for c in nb.cells[i + 1:] if exercises.check_cell_id(c)), None)
             grade_id = cell.metadata.get("nbgrader", {}).get("grade_id", "")
             exercise_id = grade_id.removesuffix("-solution") if grade_id.endswith("-solution") else following
             cell.metadata["site"] = {"solution": exercise_id or f"cell {i}", "stub": stubs[i].source}
@@ -240,8 +240,9 @@ def write_static(static: Path) -> list[str]:
 def _prepare_out(out: Path) -> Path:
     """Checks that ``out`` may be (re)written; returns an empty build folder beside it."""
     out = out.resolve()
-    if out == course.NOTEBOOKS_DIR or course.NOTEBOOKS_DIR in out.parents or out in course.NOTEBOOKS_DIR.parents:
-        raise ValueError(f"--out must not be {course.NOTEBOOKS_DIR}, inside it or above it; got {out}")
+    notebooks_dir = exercises.NOTEBOOKS_DIR
+    if out == notebooks_dir or notebooks_dir in out.parents or out in notebooks_dir.parents:
+        raise ValueError(f"--out must not be {notebooks_dir}, inside it or above it; got {out}")
     if out.exists() and not (out / MARKER).is_file() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out} exists and is not an empty folder or a site built by this command "
                          f"(no {MARKER} file in it); choose a new folder")
@@ -284,7 +285,7 @@ def build_site(out: Path, notebooks: list[Path], timeout: int = 900, log=sys.std
             for path in notebooks:
                 start = time.perf_counter()
                 try:
-                    executed.append(course.execute(path, timeout=timeout, allow_errors=False))
+                    executed.append(exercises.execute(path, timeout=timeout, allow_errors=False))
                 except CellExecutionError as error:
                     raise NotebookFailed(f"{path}: a cell failed, the site was not written\n{error}") from error
                 print(f"executed {path.name} in {time.perf_counter() - start:.0f} s", file=log, flush=True)
@@ -307,7 +308,7 @@ def build_site(out: Path, notebooks: list[Path], timeout: int = 900, log=sys.std
         for name, stem, title, links in (("README.md", "index", "minic3dm: the course", targets),
                                          ("INSTRUCTORS.md", "instructors", "Instructor guide",
                                           {**targets, **exercise_links})):
-            body = render_markdown((course.NOTEBOOKS_DIR / name).read_text(encoding="utf-8"), links)
+            body = render_markdown((exercises.NOTEBOOKS_DIR / name).read_text(encoding="utf-8"), links)
             _write_page(build / f"{stem}.html", layout, title, stem, body)
         (build / MARKER).write_text("written by python -m minic3dm.course site; the folder is replaced on rebuild\n")
         if out.exists():
@@ -341,4 +342,4 @@ def _write_page(path: Path, layout: dict, title: str, current: str, content: str
 
 def default_notebooks() -> list[Path]:
     """The course notebooks, ``notebooks/NN_*.ipynb``, in order."""
-    return sorted(course.NOTEBOOKS_DIR.glob("[0-9][0-9]_*.ipynb"))
+    return sorted(exercises.NOTEBOOKS_DIR.glob("[0-9][0-9]_*.ipynb"))

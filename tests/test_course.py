@@ -13,7 +13,7 @@ import nbformat
 import pytest
 from nbclient.exceptions import CellExecutionError
 
-from minic3dm import checks, course
+from minic3dm import checks, course, exercises
 
 FIXTURE = Path(__file__).parent / "fixtures" / "exercises_solution.ipynb"
 IDS = ["pseudo_huber", "chamfer", "deform"]
@@ -140,7 +140,7 @@ GUIDE_ROW = re.compile(r"^\| `(\w+)` \| (\d\d) \| (core|stretch) \| (\d+) min \|
 
 def solution_cells(nb):
     """(index, exercise id) of every cell with a solution region."""
-    return [(i, course._grade_id(c, "-solution")) for i, c in enumerate(nb.cells)
+    return [(i, exercises._grade_id(c, "-solution")) for i, c in enumerate(nb.cells)
             if c.cell_type == "code" and any(l.strip() == course.BEGIN for l in c.source.splitlines())]
 
 
