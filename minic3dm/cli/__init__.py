@@ -7,6 +7,7 @@
 | ``python -m minic3dm.reconstruct RUN IMAGES --masks MASKS`` | ``reconstruct`` | depth, canonical maps and point clouds of new images |
 
 ``runs`` holds the layout of a run folder, which the three share. The entry points named in
-the first column hand over to ``main`` here (``minic3dm.train`` stays the library's training
-loop; ``minic3dm/evaluate/__main__.py`` and ``minic3dm/reconstruct.py`` only forward).
+the first column hand over to ``main`` here: ``minic3dm/train/__main__.py``,
+``minic3dm/evaluate/__main__.py`` and ``minic3dm/reconstruct.py`` only forward (the package
+``minic3dm.train`` itself is the library's training loop, which ``cli.train`` imports).
 """

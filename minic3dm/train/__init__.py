@@ -34,7 +34,8 @@ of a ``torchrun`` job: each rank computes its share of every batch, the model is
 and rank 0 alone writes checkpoints (``minic3dm.distributed`` says exactly what is shared).
 Without it (the default) the loop is the single process described above.
 
-Command line: ``python -m minic3dm.train --help`` (``minic3dm.cli.train``).
+Command line: ``python -m minic3dm.train --help`` (``__main__.py`` hands over to
+``minic3dm.cli.train``, which imports this loop).
 
 Deviations from the paper: Adam (lr 3e-4, cosine decay) instead of SGD with momentum
 (lr 1e-3, divided on plateaus), because a few minutes of CPU training cannot afford SGD's
@@ -403,10 +404,3 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
         parallel.wait_for_rank_0()  # every rank returns once the last checkpoint is written
     return model
 
-
-if __name__ == "__main__":
-    import sys
-
-    from minic3dm.cli.train import main
-
-    sys.exit(main())
