@@ -277,7 +277,7 @@ class C3DM(nn.Module):
             raise ValueError(f"images must be {self.config.image_size} x {self.config.image_size}, got {H} x {W}")
         B = images.shape[0]
         camera_model, K = self._camera(camera, B, images)
-        fused, last = self.backbone(images, masks)  # (B, Cf, H', W'), (B, widths[-1], H/16, W/16)
+        fused, last = self.backbone(images, masks, check=False)  # (B, Cf, H', W'), (B, widths[-1], H/16, W/16)
         hidden = self.heads.trunk(last.flatten(1))  # (B, head_hidden)
         kappa = self.phi(fused, hidden if self.config.phi_context else None)  # (B, 3, H', W')
         mask = check_masks(masks, B, tuple(kappa.shape[-2:]))  # (B, 1, H', W')
@@ -286,7 +286,7 @@ class C3DM(nn.Module):
             m = masks.to(images.dtype)
             colour = (images * m).sum((2, 3)) / m.sum((2, 3))  # (B, 3) mean colour on the mask
             beta = beta + self.beta_colour(colour)
-        basis = self.B(kappa, basis_support(masks, tuple(kappa.shape[-2:])))  # (B, 3, D+1, H', W')
+        basis = self.B(kappa, basis_support(masks, tuple(kappa.shape[-2:])), check=False)  # (B, 3, D+1, H', W')
         X = deform(basis, alpha)  # (B, 3, H', W'), Eq. (1)
         t = solve_translation(X, R, mask, K, camera_model, (H, W), self.config.ortho_distance)
         points = torch.einsum("bij,bjhw->bihw", R, X) + t[:, :, None, None]  # Eq. (2)
@@ -336,11 +336,10 @@ class C3DM(nn.Module):
                              f"{tuple(alpha.shape) if isinstance(alpha, torch.Tensor) else type(alpha).__name__}")
         if not isinstance(R, torch.Tensor) or tuple(R.shape) != (B, 3, 3):
             raise ValueError(f"R must have shape (B, 3, 3) with B = {B}")
-        if not isinstance(kappa_bank, torch.Tensor) or kappa_bank.dim() != 2 or kappa_bank.shape[1] != 3:
-            raise ValueError("kappa_bank must have shape (M, 3)")
+        check_float(kappa_bank, "kappa_bank", (None, 3), "(M, 3)")
         if t is not None and (not isinstance(t, torch.Tensor) or tuple(t.shape) != (B, 3)):
             raise ValueError(f"t must be None or have shape (B, 3) with B = {B}")
-        basis = self.B(kappa_bank)  # (M, 3, D+1)
+        basis = self.B(kappa_bank, check=False)  # (M, 3, D+1)
         X = deform(basis.expand(B, -1, -1, -1), alpha)  # (B, M, 3)
         X = X @ R.transpose(1, 2)
         return X if t is None else X + t[:, None]
@@ -381,15 +380,14 @@ class C3DM(nn.Module):
         Returns:
             (B, 3, H, W) in [0, 1], zero outside mask_b.
         """
-        check_images_masks(image_b, mask_b)
-        if tuple(image_a.shape) != tuple(image_b.shape):
-            raise ValueError(f"image_a must have the shape of image_b {tuple(image_b.shape)}, "
-                             f"got {tuple(image_a.shape)}")
+        kappa_b = self.reconstruct(image_b, mask_b).kappa  # validates image_b and mask_b
+        if not isinstance(image_a, torch.Tensor) or tuple(image_a.shape) != tuple(image_b.shape):
+            got = tuple(image_a.shape) if isinstance(image_a, torch.Tensor) else type(image_a).__name__
+            raise ValueError(f"image_a must have the shape of image_b {tuple(image_b.shape)}, got {got}")
         beta_a = self.reconstruct(image_a, mask_a).beta
-        kappa_b = self.reconstruct(image_b, mask_b).kappa
         kappa_full = F.normalize(F.interpolate(kappa_b, size=image_b.shape[-2:], mode="bilinear",
                                                align_corners=False), dim=1, eps=1e-8)
-        return self.C(kappa_full, beta_a) * mask_b
+        return self.C(kappa_full, beta_a, check=False) * mask_b
 
     def save(self, path: str | os.PathLike) -> None:
         """Writes config + weights atomically (``minic3dm.io.replace_atomically``)."""

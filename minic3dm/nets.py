@@ -20,6 +20,9 @@ Half resolution makes the per-pixel MLP B four times cheaper than full resolutio
 
 Normalisation: GroupNorm in the conv net (no batch statistics, so train and eval modes
 compute the same function) and parameter-free L2 normalisation in the MLPs (App. A).
+
+Checks: ``Backbone``, ``BasisMLP`` and ``TextureMLP`` validate their inputs unless called with
+``check=False``, as ``C3DM.forward`` and ``train.loss_terms`` do (they validated theirs).
 """
 from __future__ import annotations
 
@@ -75,15 +78,18 @@ class Backbone(nn.Module):
         self.lateral = nn.ModuleList(_conv_block(c, fused_channels) for c in widths)
         self.fused_channels = fused_channels
 
-    def forward(self, images: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Args: images (B, 3, H, W) in [0, 1]; masks (B, 1, H, W) bool; H, W divisible by 16.
+    def forward(self, images: torch.Tensor, masks: torch.Tensor, *,
+                check: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """Args: images (B, 3, H, W) in [0, 1]; masks (B, 1, H, W) bool; H, W divisible by 16;
+        check: validate them (``C3DM.forward`` passes False: it has).
 
         Returns:
             fused (B, Cf, H/2, W/2) and the last stage (B, widths[-1], H/16, W/16).
         """
-        check_images_masks(images, masks)
+        if check:
+            check_images_masks(images, masks)
         H, W = images.shape[-2:]
-        if H % 16 or W % 16:
+        if check and (H % 16 or W % 16):
             raise ValueError(f"images height and width must be divisible by 16, got {H} x {W}")
         m = masks.to(images.dtype)
         h = torch.cat([images * m, m], dim=1)  # (B, 4, H, W)
@@ -178,7 +184,7 @@ class GlobalHeads(nn.Module):
     def from_hidden(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The shared hidden layer ``h = trunk(features)`` (B, hidden) -> alpha (B, D), beta (B, D'),
         R (B, 3, 3) with det +1."""
-        return self.alpha(h), self.beta(h), rotation_6d_to_matrix(self.rotation(h))
+        return self.alpha(h), self.beta(h), rotation_6d_to_matrix(self.rotation(h), check=False)
 
 
 def l2_normalise(h: torch.Tensor) -> torch.Tensor:
@@ -227,6 +233,8 @@ def _check_kappa(kappa: torch.Tensor) -> None:
 
 
 def _check_support(support, kappa: torch.Tensor) -> None:
+    if kappa.dim() != 4:
+        raise ValueError("support applies to kappa maps (B, 3, H', W') only")
     B, _, Hp, Wp = kappa.shape
     if not isinstance(support, torch.Tensor) or support.dtype != torch.bool or tuple(support.shape) != (B, 1, Hp, Wp):
         got = tuple(support.shape) if isinstance(support, torch.Tensor) else type(support).__name__
@@ -256,7 +264,7 @@ class BasisMLP(nn.Module):
     transposed). A 4-D input is a map ``(B, 3, H', W')`` and gives ``(B, 3, D+1, H', W')``;
     any other input is a point set ``(..., N, 3)`` and gives ``(..., N, 3, D+1)``.
     For a map, an optional ``support`` (B, 1, H', W') bool restricts the evaluation to those
-    pixels; the basis is 0 elsewhere.
+    pixels; the basis is 0 elsewhere. ``check=False`` skips the checks of kappa and support.
     """
 
     def __init__(self, D: int = 10, hidden: int = 128, sphere_residual: bool = False):
@@ -273,16 +281,15 @@ class BasisMLP(nn.Module):
             basis = basis + F.pad(kappa.unsqueeze(-1), (0, self.D))
         return basis
 
-    def forward(self, kappa: torch.Tensor, support: torch.Tensor | None = None) -> torch.Tensor:
-        _check_kappa(kappa)
-        if kappa.dim() == 4:
+    def forward(self, kappa: torch.Tensor, support: torch.Tensor | None = None, *, check: bool = True) -> torch.Tensor:
+        if check:
+            _check_kappa(kappa)
             if support is not None:
                 _check_support(support, kappa)
+        if kappa.dim() == 4:
             out = _per_pixel(lambda p: self._basis(p).flatten(-2), kappa.permute(0, 2, 3, 1), support)
             B, Hp, Wp, _ = out.shape  # (B, H', W', 3(D+1))
             return out.reshape(B, Hp, Wp, 3, self.D + 1).permute(0, 3, 4, 1, 2)
-        if support is not None:
-            raise ValueError("support applies to kappa maps (B, 3, H', W') only")
         return self._basis(kappa)
 
 
@@ -292,7 +299,8 @@ class TextureMLP(nn.Module):
     Input per point: ``concat(kappa, beta)``; output RGB in [0, 1] (sigmoid). A 4-D kappa is
     a map ``(B, 3, H', W')`` -> ``(B, 3, H', W')``; otherwise points ``(B, N, 3)`` ->
     ``(B, N, 3)``. ``beta`` is ``(B, D')`` in both cases. For a map, an optional ``support``
-    (B, 1, H', W') bool restricts the evaluation to those pixels (0 elsewhere).
+    (B, 1, H', W') bool restricts the evaluation to those pixels (0 elsewhere). ``check=False``
+    skips the checks of kappa, beta and support.
     """
 
     def __init__(self, D_beta: int = 16, hidden: int = 128):
@@ -300,20 +308,23 @@ class TextureMLP(nn.Module):
         self.D_beta = D_beta
         self.mlp = PointMLP(3 + D_beta, 3, hidden)
 
-    def forward(self, kappa: torch.Tensor, beta: torch.Tensor, support: torch.Tensor | None = None) -> torch.Tensor:
+    def _check_inputs(self, kappa, beta, support) -> None:
         _check_kappa(kappa)
-        is_map = kappa.dim() == 4
-        if not is_map and kappa.dim() != 3:
+        if kappa.dim() not in (3, 4):
             raise ValueError(f"kappa points must have shape (B, N, 3), got {tuple(kappa.shape)}")
         if not isinstance(beta, torch.Tensor) or tuple(beta.shape) != (kappa.shape[0], self.D_beta):
             got = tuple(beta.shape) if isinstance(beta, torch.Tensor) else type(beta).__name__
             raise ValueError(f"beta must have shape (B, D') = ({kappa.shape[0]}, {self.D_beta}), got {got}")
+        if support is not None:
+            _check_support(support, kappa)
+
+    def forward(self, kappa: torch.Tensor, beta: torch.Tensor, support: torch.Tensor | None = None, *,
+                check: bool = True) -> torch.Tensor:
+        if check:
+            self._check_inputs(kappa, beta, support)
+        is_map = kappa.dim() == 4
         points = kappa.permute(0, 2, 3, 1) if is_map else kappa  # (B, H', W', 3) or (B, N, 3)
         beta_b = beta.view((beta.shape[0],) + (1,) * (points.dim() - 2) + (self.D_beta,))
-        if support is not None:
-            if not is_map:
-                raise ValueError("support applies to kappa maps (B, 3, H', W') only")
-            _check_support(support, kappa)
         inputs = torch.cat([points, beta_b.expand(points.shape[:-1] + (-1,))], -1)
         rgb = _per_pixel(lambda h: torch.sigmoid(self.mlp(h)), inputs, support)
         return rgb.permute(0, 3, 1, 2) if is_map else rgb

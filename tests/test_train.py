@@ -193,6 +193,11 @@ def test_bad_inputs_raise_named_errors(car):
         train_c3dm(data, short, tiny_config(data, 5))
     with pytest.raises(ValueError, match="teacher has D = 5"):
         train_c3dm(data, teacher, tiny_config(data, 3))
+    for field in ("basis", "alpha", "R"):  # refused before the first step (the losses trust them)
+        broken = SimpleNamespace(basis=teacher.basis.clone(), alpha=teacher.alpha.clone(), R=teacher.R.clone())
+        getattr(broken, field).view(-1)[3] = float("nan")
+        with pytest.raises(ValueError, match=f"teacher.{field} must be finite"):
+            train_c3dm(data, broken, tiny_config(data, 5, inverse_propensity=False))
     for bad, message in ((dict(lr=0.0), "lr must be"), (dict(max_minutes=-1.0), "max_minutes must be"),
                          (dict(max_steps=0), "max_steps must be")):
         with pytest.raises(ValueError, match=message):

@@ -14,6 +14,13 @@ The conventions are those of ``minic3dm/conventions.md`` and hold throughout:
   ``(x, y)`` with the origin at the top-left image corner.
 - Orthographic: ``y = K[:2, :2] X[:2] + K[:2, 2]``. Perspective: ``y = (K X)[:2] / (K X)[2]``.
 
+Arguments are validated (``validation.check_float``: a ValueError naming the argument and the
+expected shape) when a function is called from outside. The functions that the losses, the
+model and the translation solve call at every step take a keyword ``check``: those callers
+validated their own arguments at their boundary and pass ``check=False`` for the tensors they
+computed from them. Guards against values where a result is undefined (a point at depth 0 in
+``project_perspective``, a degenerate 6D vector) hold either way.
+
 Paper references (C3DM, Novotny et al. 2020): the pseudo-Huber penalty is the footnote of
 Eq. (4); the ray-projection loss is Eq. (16), the closed-form perspective translation Eq. (17)
 (Appendix C); the rotation distance ``d_eps`` is Eq. (18) (Appendix D).

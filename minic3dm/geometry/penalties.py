@@ -8,7 +8,7 @@ import torch
 from minic3dm.validation import check_float
 
 
-def pseudo_huber(z: torch.Tensor, eps: float, dim: int = -1) -> torch.Tensor:
+def pseudo_huber(z: torch.Tensor, eps: float, dim: int = -1, *, check: bool = True) -> torch.Tensor:
     """Footnote of Eq. (4): ``|z|_eps = eps (sqrt(1 + (|z|/eps)^2) - 1)``.
 
     Quadratic ``|z|^2 / (2 eps)`` near 0 and linear ``|z| - eps`` far away. It is computed as
@@ -19,12 +19,15 @@ def pseudo_huber(z: torch.Tensor, eps: float, dim: int = -1) -> torch.Tensor:
         z: (..., C, ...) residuals; the L2 norm is taken over ``dim``.
         eps: soft threshold, > 0.
         dim: the dimension holding the vector components.
+        check: validate the arguments (named errors); False for callers that vouch for them
+            (``geometry``'s module docstring).
 
     Returns:
         z's shape without ``dim``, the penalty per vector.
     """
-    check_float(z, "z", (...,), "(..., C)")
-    if not (isinstance(eps, (int, float)) and eps > 0 and math.isfinite(eps)):
-        raise ValueError(f"eps must be a finite float > 0, got {eps!r}")
+    if check:
+        check_float(z, "z", (...,), "(..., C)")
+        if not (isinstance(eps, (int, float)) and eps > 0 and math.isfinite(eps)):
+            raise ValueError(f"eps must be a finite float > 0, got {eps!r}")
     sq = (z * z).sum(dim)
     return sq / (eps * (torch.sqrt(1 + sq / eps**2) + 1))

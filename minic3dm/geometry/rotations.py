@@ -19,19 +19,22 @@ def _vee(M: torch.Tensor) -> torch.Tensor:
     return torch.stack([M[..., 2, 1], M[..., 0, 2], M[..., 1, 0]], dim=-1)
 
 
-def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+def rotation_6d_to_matrix(d6: torch.Tensor, *, check: bool = True) -> torch.Tensor:
     """The continuous 6D rotation representation of Zhou et al. (2019).
 
     Gram-Schmidt on ``a1 = d6[..., :3]`` and ``a2 = d6[..., 3:]``: ``b1 = a1 / |a1|``,
     ``b2 = normalise(a2 - (b1 . a2) b1)``, ``b3 = b1 x b2``; these are the COLUMNS of R.
 
     Args:
-        d6: (..., 6). The two 3-vectors must be non-zero and not parallel.
+        d6: (..., 6). The two 3-vectors must be non-zero and not parallel (refused whatever
+            ``check`` says: a network's output can be degenerate, which no caller can vouch for).
+        check: validate the dtype, shape and finiteness of d6 (``GlobalHeads`` passes False).
 
     Returns:
         (..., 3, 3) rotation matrices, orthonormal with det +1.
     """
-    check_float(d6, "d6", (..., 6))
+    if check:
+        check_float(d6, "d6", (..., 6))
     a1, a2 = d6[..., :3], d6[..., 3:]
     n1 = torch.linalg.vector_norm(a1, dim=-1, keepdim=True)
     scale = torch.linalg.vector_norm(d6, dim=-1, keepdim=True)
@@ -156,19 +159,22 @@ def random_rotations(n: int, generator: torch.Generator | None = None, dtype=tor
     return _quaternion_to_matrix(q / torch.linalg.vector_norm(q, dim=-1, keepdim=True))
 
 
-def rotation_distance(R: torch.Tensor, R_star: torch.Tensor) -> torch.Tensor:
+def rotation_distance(R: torch.Tensor, R_star: torch.Tensor, *, check: bool = True) -> torch.Tensor:
     """App. D, Eq. (18): ``d_eps(R, R*) = (3 - tr(R^T R*)) / 2 = 1 - cos(theta)``.
 
     Smooth everywhere (no arccos), 0 for equal rotations and 2 for a half turn.
 
     Args:
         R, R_star: (..., 3, 3) rotation matrices, broadcastable against each other.
+        check: validate the arguments (named errors); False for callers that vouch for them
+            (``geometry``'s module docstring).
 
     Returns:
         (...) distances in [0, 2].
     """
-    check_float(R, "R", (..., 3, 3))
-    check_float(R_star, "R_star", (..., 3, 3))
+    if check:
+        check_float(R, "R", (..., 3, 3))
+        check_float(R_star, "R_star", (..., 3, 3))
     return (3 - (R * R_star).sum((-1, -2))) / 2  # tr(R^T R*) = sum_ij R_ij R*_ij
 
 

@@ -9,7 +9,8 @@ import torch
 from minic3dm.validation import check_float, check_point_weights
 
 
-def orthographic_translation(X_rot: torch.Tensor, y: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+def orthographic_translation(X_rot: torch.Tensor, y: torch.Tensor, weights: torch.Tensor, *,
+                             check: bool = True) -> torch.Tensor:
     """Closed-form orthographic translation: centring the 2D data (App. C, "Camera models").
 
     ``argmin_t sum_k w_k |y_k - (X_rot_k[:2] + t[:2])|^2`` gives ``t_xy`` = the weighted mean
@@ -19,22 +20,25 @@ def orthographic_translation(X_rot: torch.Tensor, y: torch.Tensor, weights: torc
         X_rot: (B, N, 3) rotated points ``R X`` (no translation yet).
         y: (B, N, 2) observed points in metric image-plane units (``unproject_orthographic``).
         weights: (B, N) visibility in [0, 1] (bool is accepted); each sample needs one > 0.
+        check: validate the arguments (named errors); False for callers that vouch for them
+            (``geometry``'s module docstring).
 
     Returns:
         (B, 3) translations with ``t[:, 2] = 0``.
     """
-    check_float(X_rot, "X_rot", (None, None, 3), "(B, N, 3)")
-    B, N, _ = X_rot.shape
-    check_float(y, "y", (None, N, 2), f"(B, N, 2) = ({B}, {N}, 2)")
-    if y.shape[0] != B:
-        raise ValueError(f"y must have shape (B, N, 2) = ({B}, {N}, 2), got {tuple(y.shape)}")
-    w = check_point_weights(weights, B, N, X_rot)
+    if check:
+        check_float(X_rot, "X_rot", (None, None, 3), "(B, N, 3)")
+        B, N, _ = X_rot.shape
+        check_float(y, "y", (None, N, 2), f"(B, N, 2) = ({B}, {N}, 2)")
+        if y.shape[0] != B:
+            raise ValueError(f"y must have shape (B, N, 2) = ({B}, {N}, 2), got {tuple(y.shape)}")
+    w = check_point_weights(weights, *X_rot.shape[:2], X_rot) if check else weights.to(X_rot.dtype)
     t_xy = (w[..., None] * (y - X_rot[..., :2])).sum(1) / w.sum(1, keepdim=True)  # (B, 2)
     return torch.cat([t_xy, torch.zeros_like(t_xy[:, :1])], dim=-1)
 
 
 def perspective_translation(X_rot: torch.Tensor, rays: torch.Tensor, weights: torch.Tensor,
-                            damping: float = 1e-6) -> torch.Tensor:
+                            damping: float = 1e-6, *, check: bool = True) -> torch.Tensor:
     """App. C Eq. (17) with visibility weights: the translation minimising the ray loss (16).
 
     ``t* = [sum_k w_k (I - Gamma_k)]^-1 [sum_k w_k (Gamma_k - I) X_rot_k]``, Gamma_k = r_k r_k^T.
@@ -51,36 +55,42 @@ def perspective_translation(X_rot: torch.Tensor, rays: torch.Tensor, weights: to
         rays: (B, N, 3) unit rays through the observed pixels (``pixel_rays``).
         weights: (B, N) visibility in [0, 1] (bool is accepted); each sample needs one > 0.
         damping: relative Tikhonov weight, >= 0.
+        check: validate the arguments (named errors); False for callers that vouch for them
+            (``geometry``'s module docstring).
 
     Returns:
         (B, 3) translations t such that ``X_rot + t`` lies closest to the rays.
     """
-    check_float(X_rot, "X_rot", (None, None, 3), "(B, N, 3)")
-    B, N, _ = X_rot.shape
-    check_float(rays, "rays", (None, N, 3), f"(B, N, 3) = ({B}, {N}, 3)")
-    if rays.shape[0] != B:
-        raise ValueError(f"rays must have shape (B, N, 3) = ({B}, {N}, 3), got {tuple(rays.shape)}")
-    if not (isinstance(damping, (int, float)) and damping >= 0 and math.isfinite(damping)):
-        raise ValueError(f"damping must be a finite float >= 0, got {damping!r}")
-    w = check_point_weights(weights, B, N, X_rot)
+    if check:
+        check_float(X_rot, "X_rot", (None, None, 3), "(B, N, 3)")
+        B, N, _ = X_rot.shape
+        check_float(rays, "rays", (None, N, 3), f"(B, N, 3) = ({B}, {N}, 3)")
+        if rays.shape[0] != B:
+            raise ValueError(f"rays must have shape (B, N, 3) = ({B}, {N}, 3), got {tuple(rays.shape)}")
+        if not (isinstance(damping, (int, float)) and damping >= 0 and math.isfinite(damping)):
+            raise ValueError(f"damping must be a finite float >= 0, got {damping!r}")
+    w = check_point_weights(weights, *X_rot.shape[:2], X_rot) if check else weights.to(X_rot.dtype)
     eye = torch.eye(3, dtype=X_rot.dtype, device=X_rot.device)
     I_minus_Gamma = eye - rays[..., :, None] * rays[..., None, :]  # (B, N, 3, 3)
     A = (w[..., None, None] * I_minus_Gamma).sum(1)  # (B, 3, 3)
-    b = -(w[..., None] * ray_distance(X_rot, rays)).sum(1)  # (Gamma_k - I) X_k = -(ray residual)
+    b = -(w[..., None] * ray_distance(X_rot, rays, check=False)).sum(1)  # (Gamma_k - I) X_k = -(ray residual)
     lam = damping * w.sum(1)  # (B,)
     return torch.linalg.solve(A + lam[:, None, None] * eye, b)
 
 
-def ray_distance(X_cam: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+def ray_distance(X_cam: torch.Tensor, rays: torch.Tensor, *, check: bool = True) -> torch.Tensor:
     """The residual of the ray-projection loss, App. C Eq. (16): ``X - (r^T X) r``.
 
     Args:
         X_cam: (..., N, 3) camera-frame points ``R X + t``.
         rays: (..., N, 3) unit rays, broadcastable against X_cam.
+        check: validate the arguments (named errors); False for callers that vouch for them
+            (``geometry``'s module docstring).
 
     Returns:
         (..., N, 3) the component of X_cam orthogonal to its ray (feed it to pseudo_huber).
     """
-    check_float(X_cam, "X_cam", (..., 3), "(..., N, 3)")
-    check_float(rays, "rays", (..., 3), "(..., N, 3)")
+    if check:
+        check_float(X_cam, "X_cam", (..., 3), "(..., N, 3)")
+        check_float(rays, "rays", (..., 3), "(..., N, 3)")
     return X_cam - (rays * X_cam).sum(-1, keepdim=True) * rays

@@ -87,7 +87,7 @@ def mask_loss(basis_sphere: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, 
     if camera_model == "perspective":
         behind = X_cam[..., 2] <= min_depth
         X_cam = torch.cat([X_cam[..., :2], X_cam[..., 2:].clamp(min=min_depth)], dim=-1)
-    y = geometry.project(X_cam, K, camera_model)  # (B, S, 2)
+    y = geometry.project(X_cam, K, camera_model, check=False)  # (B, S, 2)
     H, W = masks.shape[-2:]
     soft = F.pad(relaxed_mask(masks, radius, X_cam.dtype), (1, 1, 1, 1))  # zero border: off-image is outside
     # The padded map is one pixel larger on each side; shift and rescale the points to match.

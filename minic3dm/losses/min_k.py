@@ -108,13 +108,13 @@ def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch
     X_cam = X @ R.transpose(1, 2) + t[:, None]  # (B_j, B_i N, 3), pose of j
     if camera_model == "perspective":
         X_cam = torch.cat([X_cam[..., :2], X_cam[..., 2:].clamp(min=min_depth)], dim=-1)
-    y_warp = geometry.project(X_cam, K, camera_model)  # (B_j, B_i N, 2)
+    y_warp = geometry.project(X_cam, K, camera_model, check=False)  # (B_j, B_i N, 2)
 
     d = 0
     for f in features:
         f_warp = sample_at_pixels(f, y_warp, image_size).unflatten(1, (B, N))  # (B_j, B_i, N, C)
         f_ref = sample_at_pixels(f, y_ref, image_size)  # (B_i, N, C)
-        d = d + geometry.pseudo_huber(f_warp - f_ref[None], eps)  # (B_j, B_i, N)
+        d = d + geometry.pseudo_huber(f_warp - f_ref[None], eps, check=False)  # (B_j, B_i, N)
     d = (d / len(features)).transpose(0, 1)  # (B_i, B_j, N)
 
     per_pixel = min_k_mean(d, k, valid, check=False)  # (B_i, N)

@@ -82,11 +82,11 @@ def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
     if w_basis:
         y = torch.where(visibility[..., None], keypoints, torch.zeros_like(keypoints))  # no NaN into grid_sample
         basis_k = sample_at_pixels(basis_map.flatten(1, 2), y, image_size).unflatten(-1, (3, D1))  # (B, K, 3, D+1)
-        per_kp = pseudo_huber((basis_k - basis_star).flatten(2), eps)  # (B, K)
+        per_kp = pseudo_huber((basis_k - basis_star).flatten(2), eps, check=False)  # (B, K)
         v = visibility.to(per_kp.dtype)
         loss = loss + w_basis * ((per_kp * v).sum(1) / v.sum(1).clamp(min=1)).mean()
     if w_alpha:
-        loss = loss + w_alpha * pseudo_huber(alpha - alpha_star, eps).mean()
+        loss = loss + w_alpha * pseudo_huber(alpha - alpha_star, eps, check=False).mean()
     if w_R:
-        loss = loss + w_R * rotation_distance(R, R_star).mean()
+        loss = loss + w_R * rotation_distance(R, R_star, check=False).mean()
     return loss

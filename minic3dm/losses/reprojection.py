@@ -74,8 +74,8 @@ def solve_translation(X: torch.Tensor, R: torch.Tensor, mask: torch.Tensor, K: t
     y = map_pixel_centres((Hp, Wp), image_size, X.dtype, X.device).expand(B, -1, -1)  # (B, N, 2)
     X_rot = flatten_map(X) @ R.transpose(1, 2)  # (B, N, 3)
     if camera_model == "perspective":
-        return geometry.perspective_translation(X_rot, geometry.pixel_rays(y, K), w)
-    t = geometry.orthographic_translation(X_rot, geometry.unproject_orthographic(y, K), w)
+        return geometry.perspective_translation(X_rot, geometry.pixel_rays(y, K, check=False), w, check=False)
+    t = geometry.orthographic_translation(X_rot, geometry.unproject_orthographic(y, K, check=False), w, check=False)
     return t + torch.tensor([0.0, 0.0, ortho_distance], dtype=t.dtype, device=t.device)
 
 
@@ -107,9 +107,9 @@ def reprojection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: 
     if check:
         check_eps(eps)
     X_rot, y, w = _pose_inputs(X, R, masks, K, check)
-    t = geometry.orthographic_translation(X_rot, geometry.unproject_orthographic(y, K), w)
-    y_hat = geometry.project_orthographic(X_rot + t[:, None], K)  # (B, N, 2)
-    return ProjectionLoss(_masked_mean(geometry.pseudo_huber(y_hat - y, eps), w), t)
+    t = geometry.orthographic_translation(X_rot, geometry.unproject_orthographic(y, K, check=False), w, check=False)
+    y_hat = geometry.project_orthographic(X_rot + t[:, None], K, check=False)  # (B, N, 2)
+    return ProjectionLoss(_masked_mean(geometry.pseudo_huber(y_hat - y, eps, check=False), w), t)
 
 
 def ray_projection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: torch.Tensor,
@@ -135,10 +135,10 @@ def ray_projection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K
     if check:
         check_eps(eps)
     X_rot, y, w = _pose_inputs(X, R, masks, K, check)
-    rays = geometry.pixel_rays(y, K)  # (B, N, 3)
-    t = geometry.perspective_translation(X_rot, rays, w)
-    residual = geometry.ray_distance(X_rot + t[:, None], rays)
-    return ProjectionLoss(_masked_mean(geometry.pseudo_huber(residual, eps), w), t)
+    rays = geometry.pixel_rays(y, K, check=False)  # (B, N, 3)
+    t = geometry.perspective_translation(X_rot, rays, w, check=False)
+    residual = geometry.ray_distance(X_rot + t[:, None], rays, check=False)
+    return ProjectionLoss(_masked_mean(geometry.pseudo_huber(residual, eps, check=False), w), t)
 
 
 def naive_perspective_reprojection_loss(X: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
@@ -161,5 +161,5 @@ def naive_perspective_reprojection_loss(X: torch.Tensor, R: torch.Tensor, t: tor
     check_eps(eps)
     X_rot, y, w = _pose_inputs(X, R, masks, K, check=True)
     check_float(t, "t", (X.shape[0], 3), f"(B, 3) with B = {X.shape[0]}")
-    y_hat = geometry.project_perspective(X_rot + t[:, None], K)
-    return _masked_mean(geometry.pseudo_huber(y_hat - y, eps), w)
+    y_hat = geometry.project_perspective(X_rot + t[:, None], K, check=False)
+    return _masked_mean(geometry.pseudo_huber(y_hat - y, eps, check=False), w)

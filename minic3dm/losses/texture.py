@@ -65,7 +65,7 @@ def texture_loss(texture_net: Callable, kappa: torch.Tensor, beta: torch.Tensor,
     mf = m[:, 0].to(rendered.dtype)
     loss = rendered.new_zeros(())
     if w_photo:
-        loss = loss + w_photo * _masked_mean(geometry.pseudo_huber(rendered - target, eps_photo, dim=1), mf)
+        loss = loss + w_photo * _masked_mean(geometry.pseudo_huber(rendered - target, eps_photo, dim=1, check=False), mf)
     if w_percep:
         composite = torch.where(m, rendered, target)
         percep = []
@@ -73,6 +73,6 @@ def texture_loss(texture_net: Callable, kappa: torch.Tensor, beta: torch.Tensor,
             diff = f_rendered - f_image  # (B, C_l, H_l, W_l)
             if diff.shape[-2:] != (Hp, Wp):  # Eq. (12)'s upsample()
                 diff = F.interpolate(diff, size=(Hp, Wp), mode="bilinear", align_corners=False)
-            percep.append(_masked_mean(geometry.pseudo_huber(diff, eps_percep, dim=1), mf))
+            percep.append(_masked_mean(geometry.pseudo_huber(diff, eps_percep, dim=1, check=False), mf))
         loss = loss + w_percep * sum(percep) / len(percep)
     return loss

@@ -178,9 +178,10 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
         generator: source of the mask loss's sphere samples and the min-k loss's pixel samples.
 
     The inputs are trusted: the batch comes from samples checked at ``train_c3dm``
-    (``check_samples``) and ``out`` from ``C3DM.forward``, which validates its own inputs, so
-    the losses skip their argument checks (``check=False``). ``total_loss`` still refuses a
-    term that is not finite.
+    (``check_samples``), the teacher targets were checked there too, and ``out`` comes from
+    ``C3DM.forward``, which validates its own inputs; so the losses, and the networks B and C
+    they call, skip their argument checks (``check=False``). ``total_loss`` still refuses a
+    term that is not finite (a diverged step).
     """
     images, masks, K, cam = batch["image"], batch["mask"], out.K, out.camera_model
     B = images.shape[0]
@@ -202,12 +203,12 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
         terms["emb_align"] = emb_align_loss(out.kappa, out.R, masks, check=False)
     if w["mask"]:
         kappa_s = sample_sphere(weights.mask_samples, generator).to(images.device)
-        terms["mask"] = mask_loss(model.B(kappa_s), out.alpha, out.R, out.t, masks, K, cam, weights.mask_radius,
+        terms["mask"] = mask_loss(model.B(kappa_s, check=False), out.alpha, out.R, out.t, masks, K, cam, weights.mask_radius,
                                   check=False)
     if w["tex"]:
         first = slice(weights.tex_images)  # the batch's first tex_images draws
         support = out.mask[first]  # C runs on the mask pixels only: texture_loss reads nothing else
-        texture_net = lambda kappa, beta: model.C(kappa, beta, support=support)
+        texture_net = lambda kappa, beta: model.C(kappa, beta, support=support, check=False)
         terms["tex"] = texture_loss(texture_net, out.kappa[first], out.beta[first], images[first], masks[first],
                                     extractor, weights.w_tex_photo, weights.w_tex_percep, weights.eps_photo,
                                     weights.eps_percep, check=False)
@@ -271,6 +272,8 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
     if basis.dim() != 3 or basis.shape[2] != 3 or basis.shape[1] != dataset[0]["keypoints"].shape[0]:
         raise ValueError(f"teacher.basis must have shape (D+1, K, 3) with K = {dataset[0]['keypoints'].shape[0]} "
                          f"keypoints, got {tuple(basis.shape)}")
+    if not torch.isfinite(basis).all():
+        raise ValueError("teacher.basis must be finite, got NaN or inf")
     D = basis.shape[0] - 1
     fresh = config.fresh_pool > 0
     if fresh and fresh_source is None:
@@ -291,6 +294,9 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
                           stacklevel=2)
             dataset = [dataset[int(i)] for i in keep]
             alpha_star, R_star = alpha_star[keep], R_star[keep]
+        for name, value in (("teacher.alpha", alpha_star), ("teacher.R", R_star)):
+            if not torch.isfinite(value).all():
+                raise ValueError(f"{name} must be finite for every sample the teacher fitted, got NaN or inf")
     if config.batch_size < 2 and config.weights.w_percep:
         raise ValueError("batch_size must be >= 2 for the min-k perceptual loss (w_percep > 0)")
     pool_size = config.fresh_pool if fresh else len(dataset)
