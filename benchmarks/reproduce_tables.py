@@ -285,10 +285,10 @@ def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minu
     return "\n".join(parts)
 
 
-def tables_json(results: list[dict], s: Settings, quick: bool) -> dict:
-    """What the course loads: how the rows were made (command, commit, settings) and every job's rows."""
+def tables_json(results: list[dict], s: Settings, quick: bool, made_at: str) -> dict:
+    """What the course loads: how the rows were made (command, commit ``made_at``, settings) and every job's rows."""
     return {"command": provenance("benchmarks/reproduce_tables.py", s.threads)[0].split("`")[1],
-            "commit": commit(), "quick": quick, "steps": s.steps, "seeds": list(s.seeds),
+            "commit": made_at, "quick": quick, "steps": s.steps, "seeds": list(s.seeds),
             "categories": list(s.categories),
             "jobs": [{"category": r["category"], "seed": r["seed"], "table1": r["table1"], "table2": r["table2"]}
                      for r in results]}
@@ -332,9 +332,10 @@ def main():
     text = report(results, s, paths, folder.parent, (time.monotonic() - start) / 60, args.quick)
     print(text)
     if args.results:
+        made_at = commit()  # before the writes below change the working tree
         write_section(args.results, SECTION, text)
         tables = args.results.parent / TABLES_JSON
-        write_text(tables, json.dumps(tables_json(results, s, args.quick), indent=1) + "\n")
+        write_text(tables, json.dumps(tables_json(results, s, args.quick, made_at), indent=1) + "\n")
         print(f"wrote the section to {args.results} and every row to {tables}")
 
 
