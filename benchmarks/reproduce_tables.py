@@ -191,6 +191,29 @@ def table2(results: list[dict], name: str) -> list[dict]:
     return P.mean_over_seeds([r["table2"] for r in results if r["category"] == name])
 
 
+TABLE2_METRICS = ("d_depth", "d_pcl", "kappa err")
+
+
+def table2_side_by_side(results: list[dict], s: Settings) -> str:
+    """Table 2 of every category side by side (mean ± sd): user-available rows, a line, the oracles."""
+    by_name = {name: {row["method"]: row for row in table2(results, name)} for name in s.categories}
+    methods = list(dict.fromkeys(m for rows in by_name.values() for m in rows))
+    knows = {m: rows[m].get("knows", "user") for rows in by_name.values() for m in rows}
+    lines = ["| method | " + " | ".join(f"{name} {m}" for name in s.categories for m in TABLE2_METRICS) + " |",
+             "|---|" + "---:|" * (len(s.categories) * len(TABLE2_METRICS))]
+    for oracle in (False, True):
+        chosen = [m for m in methods if (knows[m] != "user") == oracle]
+        if oracle and chosen:
+            lines.append(f"| {P.ORACLE_LINE} |" + " |" * (len(s.categories) * len(TABLE2_METRICS)))
+        for m in chosen:
+            cells = [P.format_value(by_name[name].get(m, {}).get(metric), metric)
+                     for name in s.categories for metric in TABLE2_METRICS]
+            if set(cells) == {"-"}:  # a row of other metrics (the colour baseline)
+                continue
+            lines.append(f"| {'oracle: ' if oracle else ''}{m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def targets(results: list[dict], s: Settings) -> list[str]:
     """The targets of the module docstring, checked on the numbers (one bullet per target and category)."""
     lines = []
@@ -263,10 +286,9 @@ def figures(results: list[dict], s: Settings, folder: Path) -> list[Path]:
 def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minutes: float, quick: bool) -> str:
     """The section's text: Table 1, Table 2, the targets, the figures, the run."""
     parts = ["### Table 1 analogue: ablations (mean ± sd over seeds)", table1(results, s), "",
-             "### Table 2 analogue: C3DM against the baselines (mean ± sd over seeds)"]
-    for name in s.categories:
-        parts += [f"{name}:", "", P.table(table2(results, name), ("d_depth", "d_pcl", "F@0.2", "kappa err")), ""]
-    parts += [f"- {PAPER_TABLE2}", "- the template rows share d_pcl and F (ICP searches the pose); "
+             "### Table 2 analogue: C3DM against the baselines (mean ± sd over seeds)",
+             table2_side_by_side(results, s), ""]
+    parts += [f"- {PAPER_TABLE2}; F-scores: Fig. 5 below", "- the template rows share d_pcl and F (ICP searches the pose); "
               "the resampled ground-truth surface is Chamfer's sampling floor", "",
               "### Targets: C3DM against what a user could do, the ablation trend, the oracles"]
     parts += targets(results, s)
