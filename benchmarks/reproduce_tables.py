@@ -293,7 +293,8 @@ def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minu
               "### Targets: C3DM against what a user could do, the ablation trend, the oracles"]
     parts += targets(results, s)
     parts += ["", "### Figures", ""]
-    parts += [f"![{p.stem}]({p.relative_to(base).as_posix() if p.is_relative_to(base) else p})" for p in paths]
+    parts += [" ".join(f"![{p.stem}]({p.relative_to(base).as_posix() if p.is_relative_to(base) else p})"
+                       for p in paths)]
     teacher = np.mean([r["teacher_minutes"] for r in results])
     runs = [run for r in results for run in r["runs"]]
     parts += ["", "### Run", ""] + provenance("benchmarks/reproduce_tables.py", s.threads) + [
