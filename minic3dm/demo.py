@@ -29,7 +29,7 @@ What it does (each step shows a progress bar):
    texture model has learned: when its colour error on the held-out images is below that of one
    mean colour per image (``results.md`` says which).
 
-Time: training takes ``--minutes`` (default 2.3) of wall clock; data, teacher (it fits twice
+Time: training takes ``--minutes`` (default 2.5) of wall clock; data, teacher (it fits twice
 for perspective cameras, ``C3DPOConfig.mirror_start``), evaluation and figures add about two
 minutes on 2 idle cores (``benchmarks/RESULTS.md``, "Demo"); more on a busy machine.
 """
@@ -96,9 +96,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m minic3dm.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--category", choices=CATEGORIES, default="car", help="synthetic category (default car; ignored with --data)")
     parser.add_argument("--data", type=Path, default=None, help="your own dataset folder (see minic3dm.userdata)")
-    parser.add_argument("--minutes", type=_positive(float), default=2.3,
+    parser.add_argument("--minutes", type=_positive(float), default=2.5,
                         help="stop C3DM training after this many wall-clock minutes, or at the recipe's step budget "
-                             "if that comes first (default 2.3: the demo stays within 5)")
+                             "if that comes first (default 2.5: the demo stays within 5)")
     parser.add_argument("--steps", type=_positive(int), default=None,
                         help="train exactly this many steps instead (no time limit)")
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out/)")
