@@ -53,7 +53,7 @@ from minic3dm.evaluate import protocol as P  # noqa: E402
 from minic3dm.io import save_figure, write_text  # noqa: E402
 from minic3dm.nrsfm import C3DPOConfig  # noqa: E402
 from minic3dm.train import train_c3dm  # noqa: E402
-from results_page import commit, provenance, write_section  # noqa: E402
+from results_page import command, commit, provenance, write_section  # noqa: E402
 
 SECTION = "## Paper Tables 1-2 and Figures 4-5 (benchmarks/reproduce_tables.py)"
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
@@ -310,7 +310,7 @@ def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minu
 
 def tables_json(results: list[dict], s: Settings, quick: bool, made_at: str) -> dict:
     """What the course loads: how the rows were made (command, commit ``made_at``, settings) and every job's rows."""
-    return {"command": provenance("benchmarks/reproduce_tables.py", s.threads)[0].split("`")[1],
+    return {"command": command("benchmarks/reproduce_tables.py"),
             "commit": made_at, "quick": quick, "steps": s.steps, "seeds": list(s.seeds),
             "categories": list(s.categories),
             "jobs": [{"category": r["category"], "seed": r["seed"], "table1": r["table1"], "table2": r["table2"]}

@@ -34,10 +34,15 @@ def commit() -> str:
         return "?"
 
 
+def command(script: str) -> str:
+    """The command line this process was started with, as ``python <script> <arguments>``."""
+    return shlex.join(["python", script, *sys.argv[1:]])
+
+
 def provenance(script: str, threads: int) -> list[str]:
     """Markdown bullet lines: command, commit, date, machine (CPU, cores, torch, threads, load)."""
     load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
-    return [f"- command: `{shlex.join(['python', script, *sys.argv[1:]])}`",
+    return [f"- command: `{command(script)}`",
             f"- commit {commit()}, {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}",
             f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
             f"torch {torch.__version__}, {threads} torch thread(s); load average at the end {load}"]

@@ -27,11 +27,7 @@ def orthographic_translation(X_rot: torch.Tensor, y: torch.Tensor, weights: torc
         (B, 3) translations with ``t[:, 2] = 0``.
     """
     if check:
-        check_float(X_rot, "X_rot", (None, None, 3), "(B, N, 3)")
-        B, N, _ = X_rot.shape
-        check_float(y, "y", (None, N, 2), f"(B, N, 2) = ({B}, {N}, 2)")
-        if y.shape[0] != B:
-            raise ValueError(f"y must have shape (B, N, 2) = ({B}, {N}, 2), got {tuple(y.shape)}")
+        _check_points_and(X_rot, y, "y", 2)
     w = check_point_weights(weights, *X_rot.shape[:2], X_rot) if check else weights.to(X_rot.dtype)
     t_xy = (w[..., None] * (y - X_rot[..., :2])).sum(1) / w.sum(1, keepdim=True)  # (B, 2)
     return torch.cat([t_xy, torch.zeros_like(t_xy[:, :1])], dim=-1)
@@ -62,11 +58,7 @@ def perspective_translation(X_rot: torch.Tensor, rays: torch.Tensor, weights: to
         (B, 3) translations t such that ``X_rot + t`` lies closest to the rays.
     """
     if check:
-        check_float(X_rot, "X_rot", (None, None, 3), "(B, N, 3)")
-        B, N, _ = X_rot.shape
-        check_float(rays, "rays", (None, N, 3), f"(B, N, 3) = ({B}, {N}, 3)")
-        if rays.shape[0] != B:
-            raise ValueError(f"rays must have shape (B, N, 3) = ({B}, {N}, 3), got {tuple(rays.shape)}")
+        _check_points_and(X_rot, rays, "rays", 3)
         if not (isinstance(damping, (int, float)) and damping >= 0 and math.isfinite(damping)):
             raise ValueError(f"damping must be a finite float >= 0, got {damping!r}")
     w = check_point_weights(weights, *X_rot.shape[:2], X_rot) if check else weights.to(X_rot.dtype)
@@ -94,3 +86,13 @@ def ray_distance(X_cam: torch.Tensor, rays: torch.Tensor, *, check: bool = True)
         check_float(X_cam, "X_cam", (..., 3), "(..., N, 3)")
         check_float(rays, "rays", (..., 3), "(..., N, 3)")
     return X_cam - (rays * X_cam).sum(-1, keepdim=True) * rays
+
+
+def _check_points_and(X_rot: torch.Tensor, observed: torch.Tensor, name: str, C: int) -> None:
+    """Named errors unless X_rot is (B, N, 3) and ``observed`` (called ``name``) is (B, N, C)."""
+    check_float(X_rot, "X_rot", (None, None, 3), "(B, N, 3)")
+    B, N, _ = X_rot.shape
+    expected = f"(B, N, {C}) = ({B}, {N}, {C})"
+    check_float(observed, name, (None, N, C), expected)
+    if observed.shape[0] != B:
+        raise ValueError(f"{name} must have shape {expected}, got {tuple(observed.shape)}")
