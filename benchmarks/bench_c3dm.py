@@ -19,15 +19,22 @@ Setting (per category, per seed):
    changes something for the category.
 
 Run: ``python benchmarks/bench_c3dm.py --category car --seeds 0 1 2 [--ablations]`` (``--help``
-for the rest). Prints two markdown tables (every run; C3DM against the baselines, mean ± sd over
-the seeds); ``--results benchmarks/RESULTS.md`` also writes them into the section "C3DM: <category>".
+for the rest). One job per seed (teacher, then its runs); ``--workers`` jobs run side by side, each
+with ``--threads`` torch threads, and give the same numbers as one after another. Prints two
+markdown tables (every run; C3DM against the baselines, mean ± sd over the seeds);
+``--results benchmarks/RESULTS.md`` also writes them into the section "C3DM: <category>" and every
+run's protocol rows into ``c3dm_<category>.json`` beside it (with the command, commit and seeds),
+which the course loads.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
 import torch
@@ -37,10 +44,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable without
 from data_synth import get_category  # noqa: E402
 from minic3dm import recipes  # noqa: E402
 from minic3dm.evaluate import protocol  # noqa: E402
+from minic3dm.io import write_text  # noqa: E402
 from minic3dm.train import train_c3dm  # noqa: E402
-from results_page import provenance, write_section  # noqa: E402  (same folder)
+from results_page import command, commit, provenance, write_section  # noqa: E402  (same folder)
 
 SECTION = "## C3DM: {category}"
+RUNS_JSON = "c3dm_{category}.json"
+"""With ``--results``: every run's rows, next to the results page (notebook 08 loads the car's)."""
 ABLATIONS = {
     "no repro": {"w_repro": 0.0},
     "no percep": {"w_percep": 0.0},
@@ -80,6 +90,44 @@ def run(recipe: recipes.Recipe, train, held: protocol.HeldOut, seed: int, minute
     return summary, rows
 
 
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One seed's work: its data and teacher, then one run per variant (picklable, for the workers)."""
+
+    category: str
+    recipe: recipes.Recipe
+    seed: int
+    variants: tuple
+    minutes: float | None
+    threads: int
+    progress: bool
+
+
+def run_seed(job: Job) -> list[tuple[str, dict, list[dict]]]:
+    """The seed's split, its teacher, and each variant's run: [(variant, run summary, protocol rows)]."""
+    torch.set_num_threads(job.threads)
+    train, test = protocol.synthetic_split(get_category(job.category), job.recipe.n_train, job.seed,
+                                           job.recipe.image_size)
+    start = time.monotonic()
+    teacher = job.recipe.fit_teacher(train, job.seed)
+    print(f"[{job.category} seed {job.seed}] teacher fitted in {(time.monotonic() - start) / 60:.1f} min", flush=True)
+    held = protocol.HeldOut(train, test, teacher, get_category(job.category))
+    runs = []
+    for variant in job.variants:
+        summary, rows = run(variant_recipe(job.recipe, variant), train, held, job.seed, job.minutes, job.progress)
+        runs.append((variant, summary, rows))
+        print(f"[{job.category} seed {job.seed}] {variant}: {summary['steps']} steps, "
+              f"d_depth {rows[0].get('d_depth', float('nan')):.3f}", flush=True)
+    return runs
+
+
+def runs_json(category: str, recipe: recipes.Recipe, runs, seeds, ablation_seeds, made_at: str) -> dict:
+    """What the course loads: how the runs were made (command, commit ``made_at``, seeds) and every run's rows."""
+    return {"command": command("benchmarks/bench_c3dm.py"), "commit": made_at, "category": category,
+            "steps": recipe.steps, "seeds": sorted(seeds), "ablation_seeds": sorted(ablation_seeds),
+            "runs": [{"variant": variant, **summary, "rows": rows} for variant, summary, rows in runs]}
+
+
 def runs_table(category: str, runs: list[tuple[str, dict, list[dict]]]) -> str:
     """Every run's C3DM row: category, variant, seed, steps and ``RUN_COLUMNS``."""
     lines = ["| category | variant | seed | steps | " + " | ".join(RUN_COLUMNS) + " |",
@@ -105,7 +153,8 @@ def main():
     for field in ("n_train", "n_basis", "fresh_pool", "fresh_every", "predict_refine_steps", "image_size"):
         parser.add_argument("--" + field.replace("_", "-"), type=int, default=None,
                             help=f"override the recipe's {field}")
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per job")
+    parser.add_argument("--workers", type=int, default=1, help="seeds (jobs) run side by side")
     parser.add_argument("--progress", action="store_true")
     parser.add_argument("--results", type=Path, default=None, help="write the tables into this RESULTS.md")
     args = parser.parse_args()
@@ -117,7 +166,6 @@ def main():
                                                "predict_refine_steps", "image_size", "steps")
                  if getattr(args, f) is not None}
     recipe = dataclasses.replace(recipes.get(args.category), **overrides)
-    category = get_category(args.category)
     variants = ["full"]
     if args.ablations is not None:
         chosen = args.ablations or list(ABLATIONS)
@@ -126,21 +174,17 @@ def main():
         if skipped:
             print(f"skipped (no change for {args.category}): {', '.join(skipped)}", flush=True)
     ablation_seeds = args.ablation_seeds or args.seeds[:1]
-    runs = []
+    if args.workers < 1:
+        parser.error(f"argument --workers: must be >= 1, got {args.workers}")
+    jobs = []
     for seed in sorted(set(args.seeds) | (set(ablation_seeds) if len(variants) > 1 else set())):
-        train, test = protocol.synthetic_split(category, recipe.n_train, seed, recipe.image_size)
-        start = time.monotonic()
-        teacher = recipe.fit_teacher(train, seed)
-        print(f"[{args.category} seed {seed}] teacher fitted in {(time.monotonic() - start) / 60:.1f} min", flush=True)
-        held = protocol.HeldOut(train, test, teacher, category)
-        for variant in variants:
-            if seed not in (args.seeds if variant == "full" else ablation_seeds):
-                continue
-            summary, rows = run(variant_recipe(recipe, variant), train, held, seed, args.minutes,
-                                args.progress)
-            runs.append((variant, summary, rows))
-            print(f"[{args.category} seed {seed}] {variant}: {summary['steps']} steps, "
-                  f"d_depth {rows[0].get('d_depth', float('nan')):.3f}", flush=True)
+        runs_of_seed = [v for v in variants if seed in (args.seeds if v == "full" else ablation_seeds)]
+        jobs.append(Job(args.category, recipe, seed, tuple(runs_of_seed), args.minutes, args.threads, args.progress))
+    if args.workers == 1:
+        runs = [run for job in jobs for run in run_seed(job)]
+    else:
+        with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+            runs = [run for done in pool.map(run_seed, jobs) for run in done]
 
     full = [rows for variant, _, rows in runs if variant == "full"]
     text = (runs_table(args.category, runs) + "\n\n"
@@ -156,7 +200,12 @@ def main():
         notes.append("- ablation targets: " + ", ".join(f"{v} -> {TARGETS[v]}" for v in variants[1:]))
     print(text + "\n\n" + "\n".join(notes))
     if args.results:
+        made_at = commit()  # before the writes below change the working tree
         write_section(args.results, SECTION.format(category=args.category), text + "\n\n" + "\n".join(notes))
+        path = args.results.parent / RUNS_JSON.format(category=args.category)
+        write_text(path, json.dumps(runs_json(args.category, recipe, runs, args.seeds, ablation_seeds, made_at),
+                                    indent=1) + "\n")
+        print(f"wrote the section to {args.results} and every run's rows to {path}")
 
 
 if __name__ == "__main__":
