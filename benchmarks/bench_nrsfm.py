@@ -33,15 +33,18 @@ between the teacher's ``R*`` and the true rotations after the best global rotati
 the ground truth's own floor (``rotation_floor``): deformations that turn many keypoints together
 (the bird's head) move the rotation that keypoints alone can recover away from the body's.
 
-Run: ``python benchmarks/bench_nrsfm.py`` (about 15 minutes on one CPU thread); ``--help``.
+Run: ``python benchmarks/bench_nrsfm.py`` (about 30 CPU minutes; ``--workers 2`` runs the
+categories side by side); ``--help``. ``--results benchmarks/RESULTS.md`` writes the table into the
+section "NR-SFM" (with ``--reliability``: "NR-SFM reliability: the teacher over data seeds").
 """
 from __future__ import annotations
 
 import argparse
-import datetime
-import platform
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from functools import partial
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +63,12 @@ from minic3dm.nrsfm.factorization import fit_rigid_factorization
 from minic3dm.nrsfm.metrics import flat_depth_baseline, normalised_error, pa_mpjpe, rotation_error
 from minic3dm import recipes
 from minic3dm.teacher import fit_teacher
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from results_page import provenance, write_section  # noqa: E402  (same folder)
+
+SECTION = "## NR-SFM"
+RELIABILITY_SECTION = "## NR-SFM reliability: the teacher over data seeds"
 
 N_BASIS = {"car": 4, "face": 8, "bird": 8, "lowrank": 4, "spiky-orthographic": 0, "spiky-perspective": 0}
 SPIKY_FRAMES = 1000  # the occlusion-heavy rigid category (data_synth.spiky): 3-7 of 12 keypoints per view
@@ -175,23 +184,80 @@ def rotation_floor(dataset) -> float:
     return rotation_error((R @ Q.transpose(1, 2)).float(), R.float()).mean().item()
 
 
+def pool_map(fn, items, workers: int) -> list:
+    """``[fn(item) for item in items]``, ``workers`` processes side by side (one: in this process)."""
+    if workers == 1:
+        return [fn(item) for item in items]
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        return list(pool.map(fn, items))
+
+
+def reliability_job(job: tuple, n: int, threads: int) -> tuple:
+    torch.set_num_threads(threads)
+    return reliability_row(*job, n)
+
+
+def reliability_table(rows: list[tuple], categories: list[str], data_seeds: list[int]) -> str:
+    """One line per data seed, one column per category (teacher seed 0)."""
+    cell = {(r[0], r[1]): r for r in rows if r[2] == 0}
+    lines = ["| data seed | " + " | ".join(f"{c}: R* mean / median (deg), norm. err, CPU s" for c in categories) + " |",
+             "|---|" + "---|" * len(categories)]
+    for seed in data_seeds:
+        lines.append(f"| {seed} | " + " | ".join("{3:.1f} / {4:.1f}, {5:.3f}, {7:.0f}".format(*cell[c, seed])
+                                                for c in categories) + " |")
+    return "\n".join(lines)
+
+
 def reliability(args) -> None:
-    rows = []
+    first = pool_map(partial(reliability_job, n=args.n, threads=args.threads),
+                     [(name, seed, 0) for name in args.categories for seed in args.data_seeds], args.workers)
+    worst = {name: max((r for r in first if r[0] == name), key=lambda r: r[3])[1] for name in args.categories}
+    others = pool_map(partial(reliability_job, n=args.n, threads=args.threads),
+                      [(name, worst[name], t) for name in args.categories for t in (1, 2)], args.workers)
+    rows = first + others
+    notes = []
     for name in args.categories:
-        per_seed = [reliability_row(name, seed, 0, args.n) for seed in args.data_seeds]
-        worst = max(per_seed, key=lambda r: r[3])[1]
-        rows += per_seed + [reliability_row(name, worst, t, args.n) for t in (1, 2)]
-    print("| data | data seed | teacher seed | R* error mean (deg) | R* error median (deg) | normalised error "
-          "| fit time (s) | CPU time (s) |")
-    print("|---|---|---|---|---|---|---|---|")
-    for row in rows:
-        print("| {} | {} | {} | {:.1f} | {:.1f} | {:.3f} | {:.0f} | {:.0f} |".format(*row))
-    for name in args.categories:
+        by_teacher = [r[3] for r in rows if r[0] == name and r[1] == worst[name]]
         floor = rotation_floor(make_dataset(name, args.n, seed=args.data_seeds[0], progress=False))
-        print(f"\n{name}: the ground truth's own rotation floor (data seed {args.data_seeds[0]}): {floor:.1f} deg")
-        mine = [r for r in rows if r[0] == name and r[2] == 0]
-        print(f"\n{name}: worst mean R* error over data seeds {mine[0][1]}-{mine[-1][1]}: "
-              f"{max(r[3] for r in mine):.1f} deg; slowest fit {max(r[6] for r in rows if r[0] == name):.0f} s")
+        mine = [r for r in rows if r[0] == name]
+        notes.append(f"- {name}: worst mean R* error over the data seeds {max(r[3] for r in mine if r[2] == 0):.1f} deg; "
+                     f"teacher seeds 0 / 1 / 2 on its worst data seed {worst[name]}: "
+                     + " / ".join(f"{a:.1f}" for a in by_teacher)
+                     + f" deg; the ground truth's own rotation floor (`rotation_floor`, data seed "
+                     f"{args.data_seeds[0]}) {floor:.1f} deg; fit {min(r[7] for r in mine):.0f}-"
+                     f"{max(r[7] for r in mine):.0f} CPU s")
+    text = "\n".join(provenance("benchmarks/bench_nrsfm.py", args.threads) + [
+        f"- `fit_teacher` with the recipe's D ({', '.join(f'{c} {recipes.get(c).n_basis}' for c in args.categories)}), "
+        f"{args.n} frames, teacher seed 0, {args.workers} worker(s). R* error: the angle to the true rotations after "
+        "one best global rotation (mirrors not forgiven)", "",
+        reliability_table(rows, args.categories, args.data_seeds), ""] + notes)
+    print(text)
+    if args.results:
+        write_section(args.results, RELIABILITY_SECTION, text)
+
+
+def category_job(name: str, args) -> list[tuple]:
+    """Every setting of one category (``lowrank``: the random-view benchmark): table rows."""
+    torch.set_num_threads(args.threads)
+    settings = [lowrank_setting()] if name == "lowrank" else category_setting(name, args.n, args.seed, args.noise,
+                                                                              args.dropout)
+    return [row for setting in settings for row in run_setting(setting, args)]
+
+
+def compact_table(rows: list[tuple]) -> tuple[str, list[str]]:
+    """One line per setting: flat depth, EM-PPCA and C3DPO side by side; the other methods as lines of text."""
+    lines = ["| data | camera | corruption | D | flat depth | EM-PPCA | C3DPO | C3DPO CPU s |",
+             "|---|---|---|---:|---:|---:|---:|---:|"]
+    others, settings = [], list(dict.fromkeys(r[:3] for r in rows))
+    for data, camera, corruption in settings:
+        mine = {r[3].split(" (D=")[0]: r for r in rows if r[:3] == (data, camera, corruption)}
+        flat, em, c3dpo = mine["flat depth"], mine["EM-PPCA"], mine["C3DPO"]
+        best = "**{:.3f}** ({:.3f})" if c3dpo[4] < em[4] else "{:.3f} ({:.3f})"
+        lines.append(f"| {data} | {camera} | {corruption} | {N_BASIS[data]} | {flat[4]:.3f} ({flat[5]:.3f}) | "
+                     f"{em[4]:.3f} ({em[5]:.3f}) | {best.format(c3dpo[4], c3dpo[5])} | {c3dpo[7]:.0f} |")
+        others += [f"{data} ({corruption}), {r[3]}: {r[4]:.3f} ({r[5]:.3f})" for m, r in mine.items()
+                   if m not in ("flat depth", "EM-PPCA", "C3DPO")]
+    return "\n".join(lines), others
 
 
 def main(argv=None):
@@ -208,28 +274,39 @@ def main(argv=None):
     parser.add_argument("--reliability", action="store_true",
                         help="the teacher's rotation error over data seeds instead of the method table")
     parser.add_argument("--data-seeds", type=int, nargs="*", default=list(range(10)), help="with --reliability")
+    parser.add_argument("--workers", type=int, default=1, help="categories (--reliability: fits) side by side")
+    parser.add_argument("--results", type=Path, default=None, help="write the section into this RESULTS.md")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    print(f"Command: `python {' '.join(sys.argv)}`  ")
-    print(f"Machine: {platform.processor() or platform.machine()}, {platform.system()} {platform.release()}, "
-          f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), Python {platform.python_version()}  ")
-    print(f"Date: {datetime.datetime.now().isoformat(timespec='minutes')}\n")
+    if args.workers < 1:
+        parser.error(f"argument --workers: must be >= 1, got {args.workers}")
     if args.reliability:
         args.categories = args.categories or ["car", "face", "bird"]
         return reliability(args)
     args.categories = args.categories or ["car", "face", "bird", "spiky-orthographic", "spiky-perspective"]
-    rows = []
-    for name in args.categories:
-        for setting in category_setting(name, args.n, args.seed, args.noise, args.dropout):
-            rows += run_setting(setting, args)
-    if not args.no_lowrank:
-        rows += run_setting(lowrank_setting(), args)
+    jobs = args.categories + ([] if args.no_lowrank else ["lowrank"])
+    rows = [row for done in pool_map(partial(category_job, args=args), jobs, args.workers) for row in done]
 
     print("| data | camera | corruption | method | normalised error | PA-MPJPE | fit time (s) | CPU time (s) |")
     print("|---|---|---|---|---|---|---|---|")
     for data, camera, corruption, method, error, pa, wall, cpu in rows:
         print(f"| {data} | {camera} | {corruption} | {method} | {error:.3f} | {pa:.3f} | {wall:.1f} | {cpu:.1f} |")
+    if args.results:
+        table, others = compact_table(rows)
+        wins = sum(line.count("**") // 2 for line in table.splitlines()[2:])
+        text = "\n".join(provenance("benchmarks/bench_nrsfm.py", args.threads) + [
+            f"- {args.n} frames per category (spiky: {SPIKY_FRAMES}), data seed {args.seed}; corruption: noise "
+            f"{args.noise:g} px, dropout {args.dropout:g}; C3DPO: default `C3DPOConfig` but D; {args.workers} worker(s)",
+            "- cells: normalised error (camera-frame MPJPE after centring and the best depth flip per sample, over the "
+            "ground truth's RMS radius; car: also a per-sample scale) and in brackets PA-MPJPE (similarity-aligned, "
+            "proper rotations, the better of one global depth flip); bold where C3DPO beats EM-PPCA; EM-PPCA "
+            "with D = max(D, 1), orthographic on perspective data", "",
+            table, "",
+            f"- C3DPO beats EM-PPCA on {wins} of {len(table.splitlines()) - 2} settings.",
+            "- Other methods: " + ("; ".join(others) if others else "none") + "."])
+        write_section(args.results, SECTION, text)
+        print(f"wrote the section {SECTION!r} to {args.results}")
 
 
 if __name__ == "__main__":
