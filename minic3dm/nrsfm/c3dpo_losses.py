@@ -31,6 +31,9 @@ Losses, each a per-frame mean over the visible keypoints:
   of that family of solutions the true one deforms the mean shape least.
 
 ``|.|_eps`` is the pseudo-Huber penalty (``geometry.pseudo_huber``).
+
+These are ``fit_c3dpo``'s internals: ``prepare_views`` validates the keypoints once (every frame
+keeps a visible keypoint), so the geometry calls here skip their checks (``check=False``).
 """
 from __future__ import annotations
 
@@ -82,8 +85,8 @@ def rotate_in_plane(q: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
 def translation(X_rot: torch.Tensor, q: torch.Tensor, visibility: torch.Tensor, perspective: bool) -> torch.Tensor:
     """The closed-form translation (B, 3) of rotated shapes X_rot (B, K, 3) to points q."""
     if perspective:
-        return perspective_translation(X_rot, rays_from_normalised(q), visibility)
-    return orthographic_translation(X_rot, q, visibility)
+        return perspective_translation(X_rot, rays_from_normalised(q), visibility, check=False)
+    return orthographic_translation(X_rot, q, visibility, check=False)
 
 
 def reprojection_loss(X: torch.Tensor, R: torch.Tensor, q: torch.Tensor, visibility: torch.Tensor,
@@ -104,11 +107,11 @@ def reprojection_loss(X: torch.Tensor, R: torch.Tensor, q: torch.Tensor, visibil
         radius = (X - X.mean(1, keepdim=True)).pow(2).sum(-1).mean(-1).sqrt()[:, None]  # (B, 1)
         X_cam = X_rot + t[:, None]  # (B, K, 3)
         z_c = X_cam[..., 2].mean(1, keepdim=True).clamp_min(MIN_DEPTH * radius)  # (B, 1)
-        residual = ray_distance(X_cam, rays_from_normalised(q)) / z_c[..., None]
-        penalty = pseudo_huber(residual, eps) + torch.relu(MIN_DEPTH - X_cam[..., 2] / radius)  # (B, K)
+        residual = ray_distance(X_cam, rays_from_normalised(q), check=False) / z_c[..., None]
+        penalty = pseudo_huber(residual, eps, check=False) + torch.relu(MIN_DEPTH - X_cam[..., 2] / radius)  # (B, K)
     else:
         residual = X_rot[..., :2] + t[:, None, :2] - q  # (B, K, 2)
-        penalty = pseudo_huber(residual, eps)  # (B, K)
+        penalty = pseudo_huber(residual, eps, check=False)  # (B, K)
     return (visibility * penalty).sum(1) / visibility.sum(1)
 
 
@@ -144,7 +147,7 @@ def canonicalization_loss(psi, basis, X: torch.Tensor, R_tilde: torch.Tensor, ep
         (B,) mean penalty over the keypoints.
     """
     alpha_prime = psi(X @ R_tilde.transpose(1, 2))  # (B, D)
-    return pseudo_huber(basis(alpha_prime) - X, eps).mean(-1)
+    return pseudo_huber(basis(alpha_prime) - X, eps, check=False).mean(-1)
 
 
 def deformation_energy(X: torch.Tensor, B0: torch.Tensor) -> torch.Tensor:

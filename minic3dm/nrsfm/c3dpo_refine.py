@@ -49,13 +49,13 @@ def refine(model: C3DPOModel, views: Views, alpha: torch.Tensor, R: torch.Tensor
     for _ in tqdm(range(config.n_refine_steps), desc="C3DPO refine", disable=not progress):
         with torch.set_grad_enabled(not fix_basis):
             basis = model.basis.basis()
-        loss = frame_loss(model, views, basis, config)(every, alpha, rotation_6d_to_matrix(d6)).mean()
+        loss = frame_loss(model, views, basis, config)(every, alpha, rotation_6d_to_matrix(d6, check=False)).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         schedule.step()
         history.append(loss.item())
-    return alpha.detach(), rotation_6d_to_matrix(d6.detach()), history
+    return alpha.detach(), rotation_6d_to_matrix(d6.detach(), check=False), history
 
 
 def refine_with_search(model: C3DPOModel, views: Views, alpha: torch.Tensor, R: torch.Tensor,
