@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy
 import torch
 
 from minic3dm.io import write_text
@@ -40,12 +41,16 @@ def command(script: str) -> str:
 
 
 def provenance(script: str, threads: int) -> list[str]:
-    """Markdown bullet lines: command, commit, date, machine (CPU, cores, torch, threads, load)."""
+    """Markdown bullet lines: command, commit, date, machine (CPU, cores, torch and numpy, threads, load).
+
+    The library versions belong to the machine: a fixed seed gives the same numbers on one machine
+    and install, while another CPU or numpy build rounds differently and a long training run
+    amplifies that (``benchmarks/RESULTS.md``, "C3DM: car")."""
     load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
     return [f"- command: `{command(script)}`",
             f"- commit {commit()}, {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}",
             f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-            f"torch {torch.__version__}, {threads} torch thread(s); load average at the end {load}"]
+            f"torch {torch.__version__}, numpy {numpy.__version__}, {threads} torch thread(s); load average at the end {load}"]
 
 
 def write_section(path: Path, title: str, text: str) -> None:
