@@ -144,6 +144,14 @@ def test_bad_config_raises(field, value):
         fit_c3dpo(d["keypoints"], d["visibility"], config=C3DPOConfig(**{field: value}), progress=False)
 
 
+def test_diverging_fit_stops_with_a_named_error():
+    """The losses trust their inputs, so a diverged fit must stop at the loop's loss check, not return NaN."""
+    d = random_lowrank_keypoints(n_frames=32, n_keypoints=8, n_modes=2, seed=0)
+    cfg = C3DPOConfig(n_basis=2, n_steps=10, n_refine_steps=5, batch_size=16, hidden=16, n_layers=1, lr=1e30)
+    with pytest.raises(ValueError, match="C3DPO diverged: the stage-1 loss is nan"):
+        fit_c3dpo(d["keypoints"], d["visibility"], config=cfg, progress=False)
+
+
 def test_predict_checks_camera_arguments():
     d = random_lowrank_keypoints(n_frames=32, n_keypoints=8, n_modes=2, seed=0)
     cfg = C3DPOConfig(n_basis=2, n_steps=5, n_refine_steps=5, batch_size=16, hidden=16, n_layers=1)

@@ -53,8 +53,8 @@ from tqdm.auto import tqdm
 from minic3dm.geometry import random_rotations
 from minic3dm.validation import check_device
 
-from .c3dpo_losses import (best_hypothesis_loss, canonicalization_loss, deformation_energy, network_input,
-                           rotate_in_plane, translation)
+from .c3dpo_losses import (best_hypothesis_loss, canonicalization_loss, check_finite_loss, deformation_energy,
+                           network_input, rotate_in_plane, translation)
 from .c3dpo_net import C3DPOModel
 from .c3dpo_refine import refine_with_search
 from .c3dpo_views import Views, prepare_views
@@ -332,7 +332,7 @@ def _train(model: C3DPOModel, views: Views, config: C3DPOConfig, generator: torc
     n_warm = max(1, round(config.warmup * config.n_steps))
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: _warmup_cosine(step, n_warm, config.n_steps))
     history = {"reprojection": [], "canonicalization": []}
-    for _ in tqdm(range(config.n_steps), desc="C3DPO", disable=not progress):
+    for step in tqdm(range(config.n_steps), desc="C3DPO", disable=not progress):
         index = torch.randint(0, N, (config.batch_size,), generator=generator).to(device)
         q, w = views.q[index], views.w[index]
         if config.augment_in_plane:
@@ -345,6 +345,7 @@ def _train(model: C3DPOModel, views: Views, config: C3DPOConfig, generator: torc
         l_deform = deformation_energy(X, model.basis.basis()[0])
         loss = (l_repro.mean() + config.canonicalization_weight * l_canon.mean()
                 + config.deformation_weight * l_deform.mean())
+        check_finite_loss(loss, "stage-1", step)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

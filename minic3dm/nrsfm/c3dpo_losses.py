@@ -33,7 +33,8 @@ Losses, each a per-frame mean over the visible keypoints:
 ``|.|_eps`` is the pseudo-Huber penalty (``geometry.pseudo_huber``).
 
 These are ``fit_c3dpo``'s internals: ``prepare_views`` validates the keypoints once (every frame
-keeps a visible keypoint), so the geometry calls here skip their checks (``check=False``).
+keeps a visible keypoint), so the geometry calls here skip their checks (``check=False``) and the
+training loops check each step's loss once (``check_finite_loss``).
 """
 from __future__ import annotations
 
@@ -47,6 +48,14 @@ from minic3dm.geometry import (
 )
 
 MIN_DEPTH = 1.0  # the cheirality margin m, in shape radii
+
+
+def check_finite_loss(loss: torch.Tensor, stage: str, step: int) -> None:
+    """Raises ValueError if a training loss () is NaN or infinite: the one check on the fit's way,
+    since the losses trust their inputs (a diverged fit stops here, before its optimiser steps)."""
+    if not torch.isfinite(loss):
+        raise ValueError(f"C3DPO diverged: the {stage} loss is {loss.item()} at step {step} "
+                         f"(lower C3DPOConfig.lr / refine_lr, or check the keypoints' scale)")
 
 
 def rays_from_normalised(q: torch.Tensor) -> torch.Tensor:

@@ -14,7 +14,7 @@ from tqdm.auto import tqdm
 
 from minic3dm.geometry import matrix_to_rotation_6d, rotation_6d_to_matrix
 
-from .c3dpo_losses import deformation_energy, reprojection_loss
+from .c3dpo_losses import check_finite_loss, deformation_energy, reprojection_loss
 from .c3dpo_net import C3DPOModel
 from .c3dpo_views import Views
 from .pose_search import search_poses
@@ -46,10 +46,11 @@ def refine(model: C3DPOModel, views: Views, alpha: torch.Tensor, R: torch.Tensor
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, max(config.n_refine_steps, 1))
     every = torch.arange(len(views.q), device=views.q.device)
     history = []
-    for _ in tqdm(range(config.n_refine_steps), desc="C3DPO refine", disable=not progress):
+    for step in tqdm(range(config.n_refine_steps), desc="C3DPO refine", disable=not progress):
         with torch.set_grad_enabled(not fix_basis):
             basis = model.basis.basis()
         loss = frame_loss(model, views, basis, config)(every, alpha, rotation_6d_to_matrix(d6, check=False)).mean()
+        check_finite_loss(loss, "refinement", step)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
