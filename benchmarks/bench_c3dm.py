@@ -33,8 +33,6 @@ import dataclasses
 import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import torch
@@ -47,6 +45,7 @@ from minic3dm.evaluate import protocol  # noqa: E402
 from minic3dm.io import write_text  # noqa: E402
 from minic3dm.train import train_c3dm  # noqa: E402
 from results_page import command, commit, provenance, write_section  # noqa: E402  (same folder)
+from workers import pool_map  # noqa: E402
 
 SECTION = "## C3DM: {category}"
 RUNS_JSON = "c3dm_{category}.json"
@@ -128,6 +127,35 @@ def runs_json(category: str, recipe: recipes.Recipe, runs, seeds, ablation_seeds
             "runs": [{"variant": variant, **summary, "rows": rows} for variant, summary, rows in runs]}
 
 
+def effects_table(category: str, runs: list[tuple[str, dict, list[dict]]]) -> str:
+    """Each ablation's effect, the ablation's C3DM row minus the full run's of the same seed (errors:
+    positive means the switched-off term helps), per seed and in the mean; "" without ablations."""
+    full = {summary["seed"]: rows[0] for variant, summary, rows in runs if variant == "full"}
+    lines = []
+    for variant in dict.fromkeys(v for v, _, _ in runs if v != "full"):
+        paired = [(summary["seed"], rows[0]) for v, summary, rows in runs if v == variant and summary["seed"] in full]
+        cells = []
+        for column, digits in (("d_depth", 3), ("d_pcl", 3), ("kappa err", 1)):
+            diffs = [row[column] - full[seed][column] for seed, row in paired]
+            cells.append(" / ".join(f"{d:+.{digits}f}" for d in diffs) + f" (mean {sum(diffs) / len(diffs):+.{digits}f})")
+        seeds = ", ".join(str(seed) for seed, _ in paired)
+        lines.append(f"| {category} | {variant} | {seeds} | " + " | ".join(cells) + " |")
+    if not lines:
+        return ""
+    return "\n".join(["| category | ablation minus full | seeds | d_depth | d_pcl | kappa err (deg) |",
+                      "|---|---|---|---|---|---|"] + lines)
+
+
+def tables(category: str, runs: list[tuple[str, dict, list[dict]]]) -> str:
+    """The section's tables: every run, each ablation's effect (if any), C3DM against the baselines."""
+    full = [rows for variant, _, rows in runs if variant == "full"]
+    effects = effects_table(category, runs)
+    return (runs_table(category, runs) + "\n\n"
+            + (f"Effect of each switched-off term, paired by seed:\n\n{effects}\n\n" if effects else "")
+            + f"C3DM against the baselines, mean ± sd over {len(full)} seed(s):\n\n"
+            + protocol.table(protocol.mean_over_seeds(full)))
+
+
 def runs_table(category: str, runs: list[tuple[str, dict, list[dict]]]) -> str:
     """Every run's C3DM row: category, variant, seed, steps and ``RUN_COLUMNS``."""
     lines = ["| category | variant | seed | steps | " + " | ".join(RUN_COLUMNS) + " |",
@@ -173,23 +201,18 @@ def main():
         skipped = [v for v in chosen if v not in variants]
         if skipped:
             print(f"skipped (no change for {args.category}): {', '.join(skipped)}", flush=True)
-    ablation_seeds = args.ablation_seeds or args.seeds[:1]
+    if args.ablation_seeds is not None and args.ablations is None:
+        parser.error("argument --ablation-seeds: needs --ablations")
+    ablation_seeds = (args.ablation_seeds or args.seeds[:1]) if len(variants) > 1 else []
     if args.workers < 1:
         parser.error(f"argument --workers: must be >= 1, got {args.workers}")
     jobs = []
-    for seed in sorted(set(args.seeds) | (set(ablation_seeds) if len(variants) > 1 else set())):
+    for seed in sorted(set(args.seeds) | set(ablation_seeds)):
         runs_of_seed = [v for v in variants if seed in (args.seeds if v == "full" else ablation_seeds)]
         jobs.append(Job(args.category, recipe, seed, tuple(runs_of_seed), args.minutes, args.threads, args.progress))
-    if args.workers == 1:
-        runs = [run for job in jobs for run in run_seed(job)]
-    else:
-        with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-            runs = [run for done in pool.map(run_seed, jobs) for run in done]
+    runs = [one for seed_runs in pool_map(run_seed, jobs, args.workers) for one in seed_runs]
 
-    full = [rows for variant, _, rows in runs if variant == "full"]
-    text = (runs_table(args.category, runs) + "\n\n"
-            + f"C3DM against the baselines, mean ± sd over {len(full)} seed(s):\n\n"
-            + protocol.table(protocol.mean_over_seeds(full)))
+    text = tables(args.category, runs)
     budget = f"{args.minutes} min" if args.minutes else f"{recipe.steps} steps"
     notes = provenance("benchmarks/bench_c3dm.py", args.threads) + [
         f"- recipe {args.category} (minic3dm.recipes){' with ' + str(overrides) if overrides else ''}: {budget} per "

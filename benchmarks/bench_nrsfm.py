@@ -42,9 +42,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from functools import partial
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +64,7 @@ from minic3dm.teacher import fit_teacher
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from results_page import provenance, write_section  # noqa: E402  (same folder)
+from workers import pool_map  # noqa: E402
 
 SECTION = "## NR-SFM"
 RELIABILITY_SECTION = "## NR-SFM reliability: the teacher over data seeds"
@@ -184,15 +183,8 @@ def rotation_floor(dataset) -> float:
     return rotation_error((R @ Q.transpose(1, 2)).float(), R.float()).mean().item()
 
 
-def pool_map(fn, items, workers: int) -> list:
-    """``[fn(item) for item in items]``, ``workers`` processes side by side (one: in this process)."""
-    if workers == 1:
-        return [fn(item) for item in items]
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-        return list(pool.map(fn, items))
-
-
 def reliability_job(job: tuple, n: int, threads: int) -> tuple:
+    """``reliability_row`` of ``job`` = (category, data seed, teacher seed) with ``threads`` torch threads."""
     torch.set_num_threads(threads)
     return reliability_row(*job, n)
 
@@ -220,7 +212,8 @@ def reliability(args) -> None:
         by_teacher = [r[3] for r in rows if r[0] == name and r[1] == worst[name]]
         floor = rotation_floor(make_dataset(name, args.n, seed=args.data_seeds[0], progress=False))
         mine = [r for r in rows if r[0] == name]
-        notes.append(f"- {name}: worst mean R* error over the data seeds {max(r[3] for r in mine if r[2] == 0):.1f} deg; "
+        worst_error = max(r[3] for r in mine if r[2] == 0)
+        notes.append(f"- {name}: worst mean R* error over the data seeds {worst_error:.1f} deg; "
                      f"teacher seeds 0 / 1 / 2 on its worst data seed {worst[name]}: "
                      + " / ".join(f"{a:.1f}" for a in by_teacher)
                      + f" deg; the ground truth's own rotation floor (`rotation_floor`, data seed "
@@ -245,18 +238,21 @@ def category_job(name: str, args) -> list[tuple]:
 
 
 def compact_table(rows: list[tuple]) -> tuple[str, list[str]]:
-    """One line per setting: flat depth, EM-PPCA and C3DPO side by side; the other methods as lines of text."""
+    """One line per setting: flat depth, EM-PPCA and C3DPO side by side, and a line counting C3DPO's wins;
+    the other methods as lines of text."""
     lines = ["| data | camera | corruption | D | flat depth | EM-PPCA | C3DPO | C3DPO CPU s |",
              "|---|---|---|---:|---:|---:|---:|---:|"]
-    others, settings = [], list(dict.fromkeys(r[:3] for r in rows))
+    others, settings, wins = [], list(dict.fromkeys(r[:3] for r in rows)), 0
     for data, camera, corruption in settings:
         mine = {r[3].split(" (D=")[0]: r for r in rows if r[:3] == (data, camera, corruption)}
         flat, em, c3dpo = mine["flat depth"], mine["EM-PPCA"], mine["C3DPO"]
+        wins += c3dpo[4] < em[4]
         best = "**{:.3f}** ({:.3f})" if c3dpo[4] < em[4] else "{:.3f} ({:.3f})"
         lines.append(f"| {data} | {camera} | {corruption} | {N_BASIS[data]} | {flat[4]:.3f} ({flat[5]:.3f}) | "
                      f"{em[4]:.3f} ({em[5]:.3f}) | {best.format(c3dpo[4], c3dpo[5])} | {c3dpo[7]:.0f} |")
         others += [f"{data} ({corruption}), {r[3]}: {r[4]:.3f} ({r[5]:.3f})" for m, r in mine.items()
                    if m not in ("flat depth", "EM-PPCA", "C3DPO")]
+    lines += ["", f"- C3DPO beats EM-PPCA on {wins} of {len(settings)} settings."]
     return "\n".join(lines), others
 
 
@@ -273,7 +269,7 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--reliability", action="store_true",
                         help="the teacher's rotation error over data seeds instead of the method table")
-    parser.add_argument("--data-seeds", type=int, nargs="*", default=list(range(10)), help="with --reliability")
+    parser.add_argument("--data-seeds", type=int, nargs="+", default=list(range(10)), help="with --reliability")
     parser.add_argument("--workers", type=int, default=1, help="categories (--reliability: fits) side by side")
     parser.add_argument("--results", type=Path, default=None, help="write the section into this RESULTS.md")
     args = parser.parse_args(argv)
@@ -281,6 +277,12 @@ def main(argv=None):
 
     if args.workers < 1:
         parser.error(f"argument --workers: must be >= 1, got {args.workers}")
+    if args.results and not args.reliability and (args.categories or args.no_lowrank or args.c3dpo_steps):
+        parser.error("argument --results: writes the whole section, so it runs every setting with the default "
+                     "C3DPOConfig (drop --categories, --no-lowrank and --c3dpo-steps)")
+    if args.results and args.reliability and args.categories:
+        parser.error("argument --results: writes the whole section, so it runs every category (drop --categories)")
+    print("\n".join(provenance("benchmarks/bench_nrsfm.py", args.threads)) + "\n", flush=True)
     if args.reliability:
         args.categories = args.categories or ["car", "face", "bird"]
         return reliability(args)
@@ -294,16 +296,15 @@ def main(argv=None):
         print(f"| {data} | {camera} | {corruption} | {method} | {error:.3f} | {pa:.3f} | {wall:.1f} | {cpu:.1f} |")
     if args.results:
         table, others = compact_table(rows)
-        wins = sum(line.count("**") // 2 for line in table.splitlines()[2:])
         text = "\n".join(provenance("benchmarks/bench_nrsfm.py", args.threads) + [
             f"- {args.n} frames per category (spiky: {SPIKY_FRAMES}), data seed {args.seed}; corruption: noise "
-            f"{args.noise:g} px, dropout {args.dropout:g}; C3DPO: default `C3DPOConfig` but D; {args.workers} worker(s)",
-            "- cells: normalised error (camera-frame MPJPE after centring and the best depth flip per sample, over the "
-            "ground truth's RMS radius; car: also a per-sample scale) and in brackets PA-MPJPE (similarity-aligned, "
-            "proper rotations, the better of one global depth flip); bold where C3DPO beats EM-PPCA; EM-PPCA "
-            "with D = max(D, 1), orthographic on perspective data", "",
-            table, "",
-            f"- C3DPO beats EM-PPCA on {wins} of {len(table.splitlines()) - 2} settings.",
+            f"{args.noise:g} px, dropout {args.dropout:g}; C3DPO: default `C3DPOConfig` but D; "
+            f"{args.workers} worker(s)",
+            "- cells: normalised error (camera-frame MPJPE after centring and the best depth flip per sample, over "
+            "the ground truth's RMS radius; perspective data: also a per-sample scale) and in brackets PA-MPJPE "
+            "(similarity-aligned, proper rotations, the better of one global depth flip); bold where C3DPO beats "
+            "EM-PPCA; EM-PPCA with D = max(D, 1), orthographic on perspective data", "",
+            table,
             "- Other methods: " + ("; ".join(others) if others else "none") + "."])
         write_section(args.results, SECTION, text)
         print(f"wrote the section {SECTION!r} to {args.results}")

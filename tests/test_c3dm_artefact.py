@@ -26,6 +26,9 @@ def runs():
 
 def test_is_the_car_recipe_at_its_step_budget(runs):
     assert runs["command"].startswith("python benchmarks/bench_c3dm.py --category car")
+    for override in ("--steps", "--minutes", "--n-train", "--n-basis", "--fresh-pool", "--fresh-every",
+                     "--predict-refine-steps", "--image-size"):
+        assert override not in runs["command"], override  # the recipe as it is, not a variant of it
     assert runs["category"] == "car" and runs["steps"] == recipes.get("car").steps
     for run in runs["runs"]:
         assert run["steps"] == runs["steps"], (run["variant"], run["seed"])  # no wall-clock budget cut a run short
@@ -34,7 +37,7 @@ def test_is_the_car_recipe_at_its_step_budget(runs):
 def test_full_and_no_percep_on_three_common_seeds(runs):
     seeds = {v: {r["seed"] for r in runs["runs"] if r["variant"] == v} for v in ("full", "no percep")}
     assert seeds["full"] == set(runs["seeds"]) and seeds["no percep"] == set(runs["ablation_seeds"])
-    assert len(seeds["full"] & seeds["no percep"]) >= 3
+    assert seeds["no percep"] <= seeds["full"] and len(seeds["no percep"]) >= 3  # every ablation run has its pair
     for run in runs["runs"]:
         methods = [row["method"] for row in run["rows"]]
         assert methods[0] == P.C3DM
@@ -45,9 +48,11 @@ def test_full_and_no_percep_on_three_common_seeds(runs):
 
 
 def test_results_page_reports_the_same_runs(runs):
+    """The section's tables are, line for line, the script's tables of the committed rows, and nothing more."""
     page = (BENCH / "RESULTS.md").read_text()
     section = page.split(B.SECTION.format(category="car"), 1)[1].split("\n## ", 1)[0]
-    table = B.runs_table("car", [(r["variant"], r, r["rows"]) for r in runs["runs"]])
-    for line in table.splitlines():
-        assert line in section, line
+    tables = B.tables("car", [(r["variant"], r, r["rows"]) for r in runs["runs"]])
+    assert [line for line in section.splitlines() if line.startswith("|")] == [
+        line for line in tables.splitlines() if line.startswith("|")]
     assert f"- commit {runs['commit']}," in section
+    assert f"- command: `{runs['command']}`" in section
