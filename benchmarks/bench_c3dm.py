@@ -105,12 +105,12 @@ class Job:
 def run_seed(job: Job) -> list[tuple[str, dict, list[dict]]]:
     """The seed's split, its teacher, and each variant's run: [(variant, run summary, protocol rows)]."""
     torch.set_num_threads(job.threads)
-    train, test = protocol.synthetic_split(get_category(job.category), job.recipe.n_train, job.seed,
-                                           job.recipe.image_size)
+    category = get_category(job.category)
+    train, test = protocol.synthetic_split(category, job.recipe.n_train, job.seed, job.recipe.image_size)
     start = time.monotonic()
     teacher = job.recipe.fit_teacher(train, job.seed)
     print(f"[{job.category} seed {job.seed}] teacher fitted in {(time.monotonic() - start) / 60:.1f} min", flush=True)
-    held = protocol.HeldOut(train, test, teacher, get_category(job.category))
+    held = protocol.HeldOut(train, test, teacher, category)
     runs = []
     for variant in job.variants:
         summary, rows = run(variant_recipe(job.recipe, variant), train, held, job.seed, job.minutes, job.progress)
@@ -137,7 +137,8 @@ def effects_table(category: str, runs: list[tuple[str, dict, list[dict]]]) -> st
         cells = []
         for column, digits in (("d_depth", 3), ("d_pcl", 3), ("kappa err", 1)):
             diffs = [row[column] - full[seed][column] for seed, row in paired]
-            cells.append(" / ".join(f"{d:+.{digits}f}" for d in diffs) + f" (mean {sum(diffs) / len(diffs):+.{digits}f})")
+            mean = sum(diffs) / len(diffs)
+            cells.append(" / ".join(f"{d:+.{digits}f}" for d in diffs) + f" (mean {mean:+.{digits}f})")
         seeds = ", ".join(str(seed) for seed, _ in paired)
         lines.append(f"| {category} | {variant} | {seeds} | " + " | ".join(cells) + " |")
     if not lines:

@@ -50,7 +50,8 @@ def provenance(script: str, threads: int) -> list[str]:
     return [f"- command: `{command(script)}`",
             f"- commit {commit()}, {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}",
             f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-            f"torch {torch.__version__}, numpy {numpy.__version__}, {threads} torch thread(s); load average at the end {load}"]
+            f"torch {torch.__version__}, numpy {numpy.__version__}, {threads} torch thread(s); "
+            f"load average at the end {load}"]
 
 
 def write_section(path: Path, title: str, text: str) -> None:
