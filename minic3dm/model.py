@@ -19,7 +19,8 @@ Translation. ``t`` is never regressed (Sec. 3.2). Perspective: the closed-form m
 the ray distance, App. C Eq. (17). Orthographic: centring the 2D data gives ``t_x, t_y``;
 the depth ``t_z`` is unobservable and is set to ``C3DMConfig.ortho_distance`` so that depth
 maps are positive on the mask, as in ``data_synth`` (no loss or metric depends on it). The
-solve is ``losses.reprojection.solve_translation``, the closed form of the projection losses.
+solve is ``losses.reprojection.solve_translation``, the closed form of the projection losses;
+it runs once per forward pass and every loss that needs t reads ``C3DMOutput.t``.
 
 Inference API (used by the demo, notebooks and outside checks): ``reconstruct``,
 ``full_shape`` (with ``kappa_bank`` to build its bank), ``texture_transfer``, ``save``/``load``.

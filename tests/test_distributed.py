@@ -6,8 +6,11 @@ Tolerance. A batch of B = 4 on one process against B / 2 on each of two: the los
 means over the images of a batch (all of Eq. 19 but the min-k perceptual loss and a partial
 L_tex, which see only a process's images and are set aside here: ``w_percep = 0``,
 ``tex_images = None``) then have the same gradient up to float32 rounding. Over 20 Adam steps we
-require every logged term to agree to a relative 1e-5 and every weight to 1e-4 (measured:
-1.2e-7 and 1.1e-5), and the two checkpoints' depth maps to 1e-3 of their range.
+require every logged term to agree to a relative 1e-5 and every weight to 5e-4 (measured: 3.5e-6
+and 1.0e-4; the largest weight differences sit in directions of near-zero gradient, where Adam
+scales rounding up to steps of the learning rate's size), and the two checkpoints' depth maps to
+1e-3 of their range. The same tolerances fail a run without the gradient average (rank 0 learning
+from its half of each batch only: measured 1.1 and 4.6e-3), which the test checks too.
 """
 import dataclasses
 import os
@@ -35,6 +38,7 @@ from minic3dm.train import TrainConfig, default_model_config, train_c3dm
 
 pytestmark = pytest.mark.slow  # every test trains, two of them in several processes
 STEPS, BATCH, STOP_AT = 20, 4, 7
+TERMS_RTOL, WEIGHTS_ATOL = 1e-5, 5e-4  # the module docstring's tolerances
 ENV = {**os.environ, "OMP_NUM_THREADS": "1",
        "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
 
@@ -70,6 +74,13 @@ class Recording(Parallel):
         share = super().shard(indices)
         self.shares.append(share.tolist())
         return share
+
+
+class HalfOnly(Parallel):
+    """Rank 0 of a run that never averages its gradients: it learns from its half of each batch only."""
+
+    def shard(self, indices):
+        return indices[: len(indices) // 2]
 
 
 class StopDuring(Parallel):
@@ -134,9 +145,15 @@ def test_two_gloo_processes_reproduce_one_stop_together_and_resume(tmp_path):
     assert rank0["straight"] == rank1["straight"] and len(rank0["straight"]) == STEPS
     for step, (one, two) in enumerate(zip(single.history, rank0["straight"])):
         assert one.keys() == two.keys() == {"pr", "repro", "emb_align", "mask", "tex", "total"}
-        assert max(relative_difference(one[k], two[k]) for k in one) < 1e-5, step
+        assert max(relative_difference(one[k], two[k]) for k in one) < TERMS_RTOL, step
     for name, value in single.state_dict().items():
-        assert torch.allclose(value, rank0["weights"][name], rtol=0, atol=1e-4), name
+        assert torch.allclose(value, rank0["weights"][name], rtol=0, atol=WEIGHTS_ATOL), name
+    # the tolerances tell a missing gradient average apart
+    half = train_c3dm(data, teacher, config(data, tmp_path / "half.pt"), parallel=HalfOnly())
+    assert max(relative_difference(one[k], two[k]) for one, two in zip(single.history, half.history)
+               for k in one) > 100 * TERMS_RTOL
+    assert max((value - half.state_dict()[name]).abs().max() for name, value in single.state_dict().items()) \
+        > 2 * WEIGHTS_ATOL
     assert rank1["writes"] == [] and rank0["writes"].count("ddp.pt") == STEPS // 5 + 1  # rank 0 alone writes
 
     # a stop asked for by rank 1 ends both ranks after the same step; the resumed run is the straight one

@@ -132,6 +132,24 @@ def test_projection_losses_solve_the_translation_of_the_forward_pass(camera_mode
     assert torch.equal(t[:, :n], forward_t[:, :n])
 
 
+
+@pytest.mark.parametrize("camera_model", ["orthographic", "perspective"])
+def test_projection_losses_read_a_given_translation(camera_model):
+    """Training hands the forward pass's t to the losses (``t=out.t``): at that t the loss is the
+    one they solve for themselves; at another t it is higher (t is read, not solved again)."""
+    fn = ray_projection_loss if camera_model == "perspective" else reprojection_loss
+    g = torch.Generator().manual_seed(2)
+    X = torch.randn(2, 3, 2, 2, generator=g) * 0.3 + torch.tensor([0, 0, 2.0])[:, None, None]
+    R = so3_exp(torch.randn(2, 3, generator=g))
+    K, masks = K4.expand(2, 3, 3), FULL.expand(2, -1, -1, -1)
+    forward_t = solve_translation(X, R, resize_mask(masks, (2, 2)), K, camera_model, (4, 4), 5.0)
+    solved, given = fn(X, R, masks, K, 0.5), fn(X, R, masks, K, 0.5, t=forward_t)
+    assert given.loss.item() == pytest.approx(solved.loss.item(), rel=1e-6)
+    assert torch.equal(given.t, forward_t)
+    assert fn(X, R, masks, K, 0.5, t=forward_t + torch.tensor([0.2, -0.1, 0.0])).loss > solved.loss + 1e-3
+    with pytest.raises(ValueError, match="t must"):
+        fn(X, R, masks, K, 0.5, t=forward_t[:1])
+
 def test_naive_gradient_explodes_near_camera_plane_ray_gradient_stays_bounded():
     # Pixel (1, 1) has ray (-0.5, -0.5, 1); put its point at depth z, 0.3 off the ray in x, while
     # the other three points sit on their rays at depth 2.

@@ -6,10 +6,11 @@ pixels), the prediction ``X(y) = B(kappa(y)) [1; alpha]`` posed as ``R X + t`` w
 
 The translation t is not regressed: it is solved in closed form from the posed points and
 the pixels (Eq. 5's min over t, App. C Eq. 17) and the gradient flows through the solve into
-X and R (Sec. 3.2). ``solve_translation`` is that solve for ``C3DM.forward`` (``C3DMOutput.t``,
-which the losses of Eqs. 6 and 9 read); the two losses here solve t the same way from their
-own X and R, on their own autograd graph, and return it (the value equals the forward's t,
-whose orthographic t_z no projection reads).
+X and R (Sec. 3.2). ``solve_translation`` is that solve; ``C3DM.forward`` calls it once per
+step (``C3DMOutput.t``), and training hands that t to the two losses here as well as to the
+losses of Eqs. 6 and 9 (``t=out.t``). Called without t, the losses solve it the same way from
+their own X and R and return it (the same value: the forward's orthographic t_z is one that no
+orthographic projection reads).
 
 Averaging: pseudo-Huber per pixel, mean over the mask pixels of each image, mean over the
 batch (each image counts the same whatever its mask area; Eq. 5 writes a sum).
@@ -38,12 +39,14 @@ class ProjectionLoss(NamedTuple):
     t: torch.Tensor
 
 
-def _pose_inputs(X, R, masks, K, check: bool):
+def _pose_inputs(X, R, masks, K, check: bool, t: torch.Tensor | None = None):
     """Validates (if ``check``) and flattens: X_rot (B, N, 3), pixel centres y (B, N, 2), mask weights (B, N)."""
     if check:
         check_float(X, "X", (None, 3, None, None), "(B, 3, H', W')")
         check_rotation(R, X.shape[0])
         check_intrinsics(K, X.shape[0])
+        if t is not None:
+            check_float(t, "t", (X.shape[0], 3), f"(B, 3) with B = {X.shape[0]}")
     B, _, Hp, Wp = X.shape
     small = check_masks(masks, B, (Hp, Wp)) if check else resize_mask(masks, (Hp, Wp))
     w = flatten_map(small)[..., 0].to(X.dtype)  # (B, N)
@@ -85,7 +88,7 @@ def _masked_mean(per_pixel: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
 
 def reprojection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: torch.Tensor,
-                      eps: float = 1.0, *, check: bool = True) -> ProjectionLoss:
+                      eps: float = 1.0, *, t: torch.Tensor | None = None, check: bool = True) -> ProjectionLoss:
     """Eq. (5), orthographic camera: ``min_t sum_y || pi(R X(y) + t) - y ||_eps``, in pixels.
 
     The min over t is taken in least squares (the orthographic t of App. C, "Camera models":
@@ -98,22 +101,26 @@ def reprojection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: 
         masks: (B, 1, H, W) bool object masks of the input images.
         K: (B, 3, 3) intrinsics in input pixels (orthographic: ``y = K[:2,:2] X[:2] + K[:2,2]``).
         eps: pseudo-Huber threshold, in pixels.
+        t: (B, 3) the solved translation (``C3DMOutput.t``; its t_z is not read), or None to
+            solve it here (with t_z = 0).
         check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
             inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
     Returns:
-        ProjectionLoss(loss (), t (B, 3); solved here: with t_z = 0).
+        ProjectionLoss(loss (), t (B, 3): the given t, or the one solved here).
     """
     if check:
         check_eps(eps)
-    X_rot, y, w = _pose_inputs(X, R, masks, K, check)
-    t = geometry.orthographic_translation(X_rot, geometry.unproject_orthographic(y, K, check=False), w, check=False)
+    X_rot, y, w = _pose_inputs(X, R, masks, K, check, t)
+    if t is None:
+        t = geometry.orthographic_translation(X_rot, geometry.unproject_orthographic(y, K, check=False), w,
+                                              check=False)
     y_hat = geometry.project_orthographic(X_rot + t[:, None], K, check=False)  # (B, N, 2)
     return ProjectionLoss(_masked_mean(geometry.pseudo_huber(y_hat - y, eps, check=False), w), t)
 
 
 def ray_projection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: torch.Tensor,
-                        eps: float = 0.05, *, check: bool = True) -> ProjectionLoss:
+                        eps: float = 0.05, *, t: torch.Tensor | None = None, check: bool = True) -> ProjectionLoss:
     """App. C Eq. (16), perspective camera: ``sum_y || X_c(y) - (r(y)^T X_c(y)) r(y) ||_eps``.
 
     ``X_c = R X + t`` and ``r(y)`` is the unit ray through pixel y. The distance to the ray
@@ -126,17 +133,19 @@ def ray_projection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K
         masks: (B, 1, H, W) bool object masks of the input images.
         K: (B, 3, 3) perspective intrinsics in input pixels.
         eps: pseudo-Huber threshold, in canonical units.
+        t: (B, 3) the solved translation (``C3DMOutput.t``), or None to solve it here.
         check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
             inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
     Returns:
-        ProjectionLoss(loss (), t (B, 3)).
+        ProjectionLoss(loss (), t (B, 3): the given t, or the one solved here).
     """
     if check:
         check_eps(eps)
-    X_rot, y, w = _pose_inputs(X, R, masks, K, check)
+    X_rot, y, w = _pose_inputs(X, R, masks, K, check, t)
     rays = geometry.pixel_rays(y, K, check=False)  # (B, N, 3)
-    t = geometry.perspective_translation(X_rot, rays, w, check=False)
+    if t is None:
+        t = geometry.perspective_translation(X_rot, rays, w, check=False)
     residual = geometry.ray_distance(X_rot + t[:, None], rays, check=False)
     return ProjectionLoss(_masked_mean(geometry.pseudo_huber(residual, eps, check=False), w), t)
 
@@ -159,7 +168,6 @@ def naive_perspective_reprojection_loss(X: torch.Tensor, R: torch.Tensor, t: tor
         () scalar, mean over mask pixels and batch.
     """
     check_eps(eps)
-    X_rot, y, w = _pose_inputs(X, R, masks, K, check=True)
-    check_float(t, "t", (X.shape[0], 3), f"(B, 3) with B = {X.shape[0]}")
+    X_rot, y, w = _pose_inputs(X, R, masks, K, True, t)
     y_hat = geometry.project_perspective(X_rot + t[:, None], K, check=False)
     return _masked_mean(geometry.pseudo_huber(y_hat - y, eps, check=False), w)

@@ -192,9 +192,9 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
                                  basis_star.expand(B, -1, -1, -1), alpha_star, R_star, tuple(images.shape[-2:]),
                                  weights.w_alpha, weights.w_R, weights.eps_pr, weights.w_basis, check=False)
     if w["repro"]:
-        terms["repro"] = (ray_projection_loss(out.X, out.R, masks, K, weights.eps_ray, check=False)
-                          if cam == "perspective"
-                          else reprojection_loss(out.X, out.R, masks, K, weights.eps_repro, check=False)).loss
+        repro = ray_projection_loss if cam == "perspective" else reprojection_loss
+        eps = weights.eps_ray if cam == "perspective" else weights.eps_repro
+        terms["repro"] = repro(out.X, out.R, masks, K, eps, t=out.t, check=False).loss  # t solved once, in forward
     if w["percep"]:
         terms["percep"] = min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
                                                 weights.k, weights.eps_percep, allowed, n_pixels=weights.percep_pixels,
