@@ -32,8 +32,6 @@ import json
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from pathlib import Path
 
 import matplotlib
@@ -54,6 +52,7 @@ from minic3dm.io import save_figure, write_text  # noqa: E402
 from minic3dm.nrsfm import C3DPOConfig  # noqa: E402
 from minic3dm.train import train_c3dm  # noqa: E402
 from results_page import command, commit, provenance, write_section  # noqa: E402
+from workers import pool_map  # noqa: E402
 
 SECTION = "## Paper Tables 1-2 and Figures 4-5 (benchmarks/reproduce_tables.py)"
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
@@ -341,16 +340,13 @@ def main():
 
     start = time.monotonic()
     jobs = [(name, seed, s) for name in s.categories for seed in s.seeds]
-    if s.workers == 1:
-        results = [run_job(job) for job in jobs]
-    else:
-        with ProcessPoolExecutor(s.workers, mp_context=get_context("spawn")) as pool:
-            futures = [pool.submit(run_job, job) for job in jobs]
-            for done in as_completed(futures):
-                r = done.result()
-                print(f"done: {r['category']} seed {r['seed']} ({sum(1 for f in futures if f.done())} of {len(jobs)})",
-                      flush=True)
-            results = [f.result() for f in futures]
+    finished = []
+
+    def report_done(r: dict) -> None:
+        finished.append(r)
+        print(f"done: {r['category']} seed {r['seed']} ({len(finished)} of {len(jobs)})", flush=True)
+
+    results = pool_map(run_job, jobs, s.workers, on_done=report_done)
     paths = figures(results, s, folder)
     text = report(results, s, paths, folder.parent, (time.monotonic() - start) / 60, args.quick)
     print(text)

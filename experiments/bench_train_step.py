@@ -3,7 +3,7 @@
 Setting: ``data_synth`` category at the recipe's image size, the recipe's C3DPO teacher fitted on
 ``--n-train`` images (not timed), then ``train_c3dm`` with the recipe (``minic3dm.recipes``) for
 ``--steps`` steps with a fresh pool of ``--fresh-pool`` samples every ``--fresh-every`` steps
-(default: the recipe's) (``minic3dm.sampling.FreshPools`` renders the next pool
+(default: the recipe's) (``minic3dm.pools.FreshPools`` renders the next pool
 in a background thread). Timed: the whole ``train_c3dm`` call, so model construction, the first
 pool (rendered in the loop's thread) and the optimiser's start-up count too. ``--fresh-every``
 larger than ``--steps`` gives the cost of the training step alone (one pool, no refresh).

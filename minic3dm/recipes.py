@@ -129,14 +129,14 @@ class Recipe:
         return TrainConfig(**{**settings, **changes})
 
     def fresh_source(self, image_size: int | None = None) -> Callable[[int, int], Sequence[dict]] | None:
-        """The renderer of fresh samples (``sampling.synthetic_source``), None without fresh pools.
+        """The renderer of fresh samples (``pools.synthetic_source``), None without fresh pools.
 
         Args:
             image_size: H = W of the rendered samples (None: the recipe's).
         """
         if not self.fresh_pool:
             return None
-        from minic3dm.sampling import synthetic_source
+        from minic3dm.pools import synthetic_source
 
         return synthetic_source(self.name, image_size=image_size or self.image_size)
 

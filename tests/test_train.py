@@ -1,4 +1,4 @@
-"""Tests of minic3dm.train and minic3dm.sampling: the loop learns, is seeded and resumes exactly,
+"""Tests of minic3dm.train, minic3dm.sampling and minic3dm.pools: the loop learns, is seeded and resumes exactly,
 rejects bad data, and builds batches as App. A says (inverse propensity, other instances)."""
 import dataclasses
 import math
@@ -15,8 +15,9 @@ from minic3dm.losses import LossWeights, texture_loss
 from minic3dm.model import CameraSpec
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo
 from minic3dm import recipes
-from minic3dm.sampling import (BatchSampler, FreshPools, allowed_pairs, azimuths, check_samples, collate, fresh_pool,
-                               fresh_seed, inverse_propensity_weights, synthetic_source, up_axis)
+from minic3dm.pools import FreshPools, fresh_pool, fresh_seed, synthetic_source
+from minic3dm.sampling import (BatchSampler, allowed_pairs, azimuths, check_samples, collate, inverse_propensity_weights,
+                               up_axis)
 from minic3dm.checkpoint import load_checkpoint
 from minic3dm.train import TrainConfig, default_model_config, loss_terms, train_c3dm
 

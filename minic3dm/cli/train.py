@@ -45,7 +45,7 @@ from minic3dm.checkpoint import CheckpointError, load_checkpoint
 from minic3dm.cli import runs
 from minic3dm.demo import _output_problem, _positive, teacher_config
 from minic3dm.distributed import Parallel
-from minic3dm.sampling import synthetic_source
+from minic3dm.pools import synthetic_source
 from minic3dm.teacher import fit_teacher
 from minic3dm.train import TrainConfig, train_c3dm
 from minic3dm.userdata import UserDataError

@@ -2,7 +2,7 @@
 
 What is held out. Synthetic data: the teacher and C3DM train on
 ``make_dataset(category, n_train, seed=train_seed + run seed)`` (C3DM also on fresh pools,
-seeds from ``sampling.FRESH_SEED_BASE`` up) and are scored on the fixed set
+seeds from ``pools.FRESH_SEED_BASE`` up) and are scored on the fixed set
 ``make_dataset(category, n_test, seed=test_seed)`` of other instances (``synthetic_split``).
 Your own data: a ``test_fraction`` of the instances, drawn with the run seed (``own_data_split``).
 

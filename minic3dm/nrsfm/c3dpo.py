@@ -8,8 +8,8 @@ learns a shape basis ``B`` (mean + D deformation shapes), and for every image th
 
 projects onto the keypoints. Two stages:
 
-1. **C3DPO** (Novotny et al. 2019): the networks of ``c3dpo_net`` trained with the losses of
-   ``c3dpo_losses`` (reprojection or ray projection + canonicalisation), with in-plane
+1. **C3DPO** (Novotny et al. 2019, ``c3dpo_stage1``): the networks of ``c3dpo_net`` trained with
+   the losses of ``c3dpo_losses`` (reprojection or ray projection + canonicalisation), with in-plane
    rotation augmentation, by Adam on minibatches. The mean shape starts from a rigid
    Tomasi-Kanade factorisation (missing keypoints imputed at rank 3): from a random start,
    with a narrow range of views (``face``: yaw within +-60 deg), the depth of the mean shape
@@ -27,7 +27,7 @@ projects onto the keypoints. Two stages:
    frame tries the 24 quarter-turn compositions of its pose and keeps the one with the lowest
    loss; the refinement then runs again, and the two alternate ``n_pose_rounds`` times.
 
-Handedness. A shape and its mirror image (depth negated) project alike under an orthographic
+Handedness (``c3dpo_mirror``). A shape and its mirror image (depth negated) project alike under an orthographic
 camera and nearly alike under a weak perspective, and the rigid start fixes one of the two at
 random. Perspective fits therefore run from both (``C3DPOConfig.mirror_start``) and keep the lower
 loss; orthographic fits take the one in which the hidden keypoints lie behind the visible ones
@@ -48,15 +48,13 @@ import math
 from dataclasses import dataclass
 
 import torch
-from tqdm.auto import tqdm
-
-from minic3dm.geometry import random_rotations
 from minic3dm.validation import check_device
 
-from .c3dpo_losses import (best_hypothesis_loss, canonicalization_loss, check_finite_loss, deformation_energy,
-                           network_input, rotate_in_plane, translation)
+from .c3dpo_losses import network_input, translation
+from .c3dpo_mirror import hidden_in_front, mirror_depth, mirror_rotations
 from .c3dpo_net import C3DPOModel
 from .c3dpo_refine import refine_with_search
+from .c3dpo_stage1 import best_hypotheses, train_networks
 from .c3dpo_views import Views, prepare_views
 from .empca import impute_rank3
 from .factorization import fit_rigid_factorization
@@ -193,7 +191,7 @@ class C3DPOResult:
         device = self.basis.device
         views = prepare_views(keypoints, visibility, camera, device, scale=self.scale)
         with torch.no_grad():
-            alpha, R = _initial_guess(self.model, views, self.config.eps, self.reflected)
+            alpha, R = best_hypotheses(self.model, views, self.config.eps, self.reflected)
         alpha, R, refine_history, switched = refine_with_search(self.model, views, alpha, R, self.config,
                                                                  fix_basis=True, progress=progress)
         return _assemble(self.model, views, alpha, R, {"refine": refine_history, "pose_switched": switched},
@@ -231,7 +229,7 @@ def fit_c3dpo(keypoints: torch.Tensor, visibility: torch.Tensor | None = None, c
     rigid = _rigid_mean_shape(views)
     starts = [rigid]
     if views.perspective and config.mirror_start:
-        starts.append(_mirror_depth(rigid))
+        starts.append(mirror_depth(rigid))
     fits = [_fit_from(start, views, config, device, progress) for start in starts]
     return min(fits, key=_final_loss)
 
@@ -252,43 +250,18 @@ def _fit_from(mean_shape: torch.Tensor, views: Views, config: C3DPOConfig, devic
                        unit_mean=views.perspective, generator=generator).to(device)
     with torch.no_grad():
         model.basis.mean.copy_(mean_shape)
-    history = _train(model, views, config, generator, progress)
+    history = train_networks(model, views, config, generator, progress)
     with torch.no_grad():
-        alpha, R = _initial_guess(model, views, config.eps)
+        alpha, R = best_hypotheses(model, views, config.eps)
     alpha, R, history["refine"], history["pose_switched"] = refine_with_search(
         model, views, alpha, R, config, fix_basis=False, progress=progress)
-    reflected = not views.perspective and config.hidden_behind and _hidden_in_front(model, views, alpha, R)
+    reflected = not views.perspective and config.hidden_behind and hidden_in_front(model, views, alpha, R)
     if reflected:
         with torch.no_grad():
-            model.basis.mean.copy_(_mirror_depth(model.basis.mean))
-            model.basis.modes.copy_(_mirror_depth(model.basis.modes))
-        R = _mirror_rotations(R)
+            model.basis.mean.copy_(mirror_depth(model.basis.mean))
+            model.basis.modes.copy_(mirror_depth(model.basis.modes))
+        R = mirror_rotations(R)
     return _assemble(model, views, alpha, R, history, config, reflected)
-
-
-def _mirror_depth(X: torch.Tensor) -> torch.Tensor:
-    """``Z X`` with ``Z = diag(1, 1, -1)`` for points X (..., 3): the mirror image, depth negated."""
-    return X * torch.tensor([1.0, 1.0, -1.0], dtype=X.dtype, device=X.device)
-
-
-def _mirror_rotations(R: torch.Tensor) -> torch.Tensor:
-    """``Z R Z`` for R (..., 3, 3): the rotation that shows the mirrored shape ``Z X`` as the
-    mirror image ``Z (R X)`` of the original view (``_mirror_depth``)."""
-    Z = torch.tensor([1.0, 1.0, -1.0], dtype=R.dtype, device=R.device)
-    return R * Z[:, None] * Z  # row i and column j scaled by Z_i Z_j
-
-
-@torch.no_grad()
-def _hidden_in_front(model: C3DPOModel, views: Views, alpha: torch.Tensor, R: torch.Tensor) -> bool:
-    """True if, averaged over the frames with both kinds, the hidden keypoints of the fit are
-    nearer the camera (smaller camera-frame z) than the visible ones."""
-    z = (model.basis(alpha) @ R.transpose(1, 2))[..., 2]  # (N, K) camera-frame depth, normalised units
-    visible, hidden = views.w, 1 - views.w
-    both = (visible.sum(1) > 0) & (hidden.sum(1) > 0)
-    if not both.any():
-        return False
-    gap = (z * hidden).sum(1) / hidden.sum(1).clamp(min=1e-8) - (z * visible).sum(1) / visible.sum(1).clamp(min=1e-8)
-    return bool(gap[both].mean() < 0)
 
 
 def _rigid_mean_shape(views: Views) -> torch.Tensor:
@@ -322,59 +295,6 @@ def _check_config(config: C3DPOConfig) -> None:
         value = getattr(config, name)
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
             raise ValueError(f"config.{name} must be a finite number >= 0, got {value!r}.")
-
-
-def _train(model: C3DPOModel, views: Views, config: C3DPOConfig, generator: torch.Generator,
-           progress: bool) -> dict:
-    """Stage 1: C3DPO's losses on random minibatches, Adam with warm-up and cosine decay."""
-    N, device = len(views.q), views.q.device
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    n_warm = max(1, round(config.warmup * config.n_steps))
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: _warmup_cosine(step, n_warm, config.n_steps))
-    history = {"reprojection": [], "canonicalization": []}
-    for step in tqdm(range(config.n_steps), desc="C3DPO", disable=not progress):
-        index = torch.randint(0, N, (config.batch_size,), generator=generator).to(device)
-        q, w = views.q[index], views.w[index]
-        if config.augment_in_plane:
-            q = rotate_in_plane(q, (2 * math.pi * torch.rand(config.batch_size, generator=generator)).to(device))
-        alpha, R = model.phi(network_input(q, w, views.perspective), w)  # (B, M, D), (B, M, 3, 3)
-        l_repro, alpha, R, X = best_hypothesis_loss(alpha, R, model.basis(alpha), q, w, views.perspective,
-                                                    config.eps)
-        R_tilde = random_rotations(config.batch_size, generator).to(device)
-        l_canon = canonicalization_loss(model.psi, model.basis, X, R_tilde, config.eps)
-        l_deform = deformation_energy(X, model.basis.basis()[0])
-        loss = (l_repro.mean() + config.canonicalization_weight * l_canon.mean()
-                + config.deformation_weight * l_deform.mean())
-        check_finite_loss(loss, "stage-1", step)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        schedule.step()
-        history["reprojection"].append(l_repro.mean().item())
-        history["canonicalization"].append(l_canon.mean().item())
-    return history
-
-
-def _warmup_cosine(step: int, n_warm: int, n_steps: int) -> float:
-    """Learning-rate factor: linear warm-up over ``n_warm`` steps, then cosine decay to 0."""
-    if step < n_warm:
-        return (step + 1) / n_warm
-    return 0.5 * (1 + math.cos(math.pi * (step - n_warm) / max(n_steps - n_warm, 1)))
-
-
-def _initial_guess(model: C3DPOModel, views: Views, eps: float, reflected: bool = False, chunk: int = 4096):
-    """Phi's best hypothesis for every frame: alpha (N, D), R (N, 3, 3); ``reflected``: Phi's
-    rotations mirrored to match a mirrored basis (``C3DPOResult.reflected``)."""
-    alphas, Rs = [], []
-    for start in range(0, len(views.q), chunk):
-        q, w = views.q[start:start + chunk], views.w[start:start + chunk]
-        alpha, R = model.phi(network_input(q, w, views.perspective), w)
-        if reflected:
-            R = _mirror_rotations(R)
-        _, alpha, R, _ = best_hypothesis_loss(alpha, R, model.basis(alpha), q, w, views.perspective, eps)
-        alphas.append(alpha)
-        Rs.append(R)
-    return torch.cat(alphas), torch.cat(Rs)
 
 
 def _assemble(model: C3DPOModel, views: Views, alpha: torch.Tensor, R: torch.Tensor, history: dict,

@@ -6,7 +6,8 @@ keypoints, supervised by an NR-SFM teacher (the ``fit_c3dpo`` result): per step 
 1. draws a batch of B images (``minic3dm.sampling``: inverse propensity over the teacher's
    azimuth, distinct instances),
 2. runs the model (``C3DM.forward``: kappa, basis, alpha, beta, R, closed-form t),
-3. computes every loss of non-zero weight (``loss_terms``) and their total (Eq. 19),
+3. computes every loss of non-zero weight (``loss_terms``, ``train/terms.py``) and their total
+   (Eq. 19),
 4. takes one optimiser step, logs the weighted terms, and checkpoints every so often.
 
 Data. ``dataset`` is any sequence of sample dicts (``data_synth.make_dataset`` or your own
@@ -21,9 +22,9 @@ the data come from a renderer, pass ``fresh_source(n, seed) -> sequence of sampl
 ``TrainConfig.fresh_pool``: the training pool is then replaced every ``fresh_every`` steps by
 ``fresh_pool`` newly rendered samples (seeded by the run seed and the refresh count), whose
 teacher targets come from ``teacher.predict`` on their keypoints; ``dataset`` is used only to
-check the format. ``minic3dm.sampling.synthetic_source`` builds such a source from a
+check the format. ``minic3dm.pools.synthetic_source`` builds such a source from a
 ``data_synth`` category. The next pool is rendered in a background thread while the current
-one trains (``sampling.FreshPools``); on a 2-core CPU that hides most of its cost.
+one trains (``pools.FreshPools``); on a 2-core CPU that hides most of its cost.
 
 History. ``model.history`` is a list with one dict per step: the weighted value of each term
 (keys of ``losses.TERMS``) and ``"total"``. It is saved in checkpoints, not by ``model.save``.
@@ -56,10 +57,11 @@ from tqdm.auto import tqdm
 from minic3dm.checkpoint import (CheckpointError, check_checkpoint_path, check_resume, load_checkpoint, run_identity,
                                  save_checkpoint)
 from minic3dm.features import FilterBankFeatures, PhotometricFeatures
-from minic3dm.losses import (LossWeights, emb_align_loss, mask_loss, min_k_perceptual_loss, prior_loss,
-                             ray_projection_loss, reprojection_loss, sample_sphere, texture_loss, total_loss)
-from minic3dm.model import C3DM, C3DMConfig, C3DMOutput, CameraSpec
-from minic3dm.sampling import FreshPools, TrainingPool, allowed_pairs, check_samples, collate
+from minic3dm.losses import LossWeights, total_loss
+from minic3dm.model import C3DM, C3DMConfig, CameraSpec
+from minic3dm.pools import FreshPools, TrainingPool
+from minic3dm.sampling import allowed_pairs, check_samples, collate
+from minic3dm.train.terms import loss_terms
 from minic3dm.validation import check_device, is_int, is_real
 
 
@@ -159,62 +161,6 @@ class TrainConfig:
         check_device(self.device, "TrainConfig.device")
 
 
-# ----------------------------------------------------------------------------- losses
-
-
-def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tensor, R_star: torch.Tensor,
-               basis_star: torch.Tensor, weights: LossWeights, extractor, allowed: torch.Tensor,
-               generator: torch.Generator) -> dict[str, torch.Tensor]:
-    """Every term of Eq. (19) whose weight is non-zero, unweighted, keyed by ``losses.TERMS``.
-
-    Args:
-        model: the C3DM (its B and C networks are needed by the mask and texture losses).
-        out: ``model(images, masks, camera)`` on the batch.
-        batch: the collated batch (``collate``).
-        alpha_star: (B, D) and R_star: (B, 3, 3), the teacher targets of the batch.
-        basis_star: (K, 3, D+1) the teacher basis at the keypoints, layout of ``out.basis``.
-        weights: LossWeights; extractor: feature extractor of the appearance losses.
-        allowed: (B, B) bool, which images the min-k loss may compare.
-        generator: source of the mask loss's sphere samples and the min-k loss's pixel samples.
-
-    The inputs are trusted: the batch comes from samples checked at ``train_c3dm``
-    (``check_samples``), the teacher targets were checked there too, and ``out`` comes from
-    ``C3DM.forward``, which validates its own inputs; so the losses, and the networks B and C
-    they call, skip their argument checks (``check=False``). ``total_loss`` still refuses a
-    term that is not finite (a diverged step).
-    """
-    images, masks, K, cam = batch["image"], batch["mask"], out.K, out.camera_model
-    B = images.shape[0]
-    w = weights.term_weights(cam)
-    terms = {}
-    if w["pr"]:
-        terms["pr"] = prior_loss(out.basis, out.alpha, out.R, batch["keypoints"], batch["keypoint_visibility"],
-                                 basis_star.expand(B, -1, -1, -1), alpha_star, R_star, tuple(images.shape[-2:]),
-                                 weights.w_alpha, weights.w_R, weights.eps_pr, weights.w_basis, check=False)
-    if w["repro"]:
-        repro = ray_projection_loss if cam == "perspective" else reprojection_loss
-        eps = weights.eps_ray if cam == "perspective" else weights.eps_repro
-        terms["repro"] = repro(out.X, out.R, masks, K, eps, t=out.t, check=False).loss  # t solved once, in forward
-    if w["percep"]:
-        terms["percep"] = min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
-                                                weights.k, weights.eps_percep, allowed, n_pixels=weights.percep_pixels,
-                                                generator=generator, check=False)
-    if w["emb_align"]:
-        terms["emb_align"] = emb_align_loss(out.kappa, out.R, masks, check=False)
-    if w["mask"]:
-        kappa_s = sample_sphere(weights.mask_samples, generator).to(images.device)
-        terms["mask"] = mask_loss(model.B(kappa_s, check=False), out.alpha, out.R, out.t, masks, K, cam, weights.mask_radius,
-                                  check=False)
-    if w["tex"]:
-        first = slice(weights.tex_images)  # the batch's first tex_images draws
-        support = out.mask[first]  # C runs on the mask pixels only: texture_loss reads nothing else
-        texture_net = lambda kappa, beta: model.C(kappa, beta, support=support, check=False)
-        terms["tex"] = texture_loss(texture_net, out.kappa[first], out.beta[first], images[first], masks[first],
-                                    extractor, weights.w_tex_photo, weights.w_tex_percep, weights.eps_photo,
-                                    weights.eps_percep, check=False)
-    return terms
-
-
 # ----------------------------------------------------------------------------- the loop
 
 
@@ -257,7 +203,7 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
         teacher: the ``fit_c3dpo`` result on the dataset's keypoints: ``basis`` (D+1, K, 3),
             ``alpha`` (N, D), ``R`` (N, 3, 3), and ``predict`` if ``fresh_source`` is given.
         config: TrainConfig.
-        fresh_source: optional ``(n, seed) -> samples`` renderer (``sampling.synthetic_source``).
+        fresh_source: optional ``(n, seed) -> samples`` renderer (``pools.synthetic_source``).
         parallel: None (one process) or the ``minic3dm.distributed.Parallel`` of this rank;
             ``config.batch_size`` is then the batch of all ranks together.
 

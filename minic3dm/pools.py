@@ -1,0 +1,129 @@
+"""Training pools: the samples a run draws its batches from, with their teacher targets.
+
+Training draws its batches from a ``TrainingPool``: samples (a sequence of sample
+dicts), their teacher targets ``alpha*``, ``R*`` and a ``BatchSampler`` over them. The pool is
+either the training set with the teacher's own fit, or (``fresh_pool``) samples newly rendered
+by a ``fresh_source`` with targets from ``teacher.lift`` (``teacher.predict`` on their keypoints).
+``FreshPools`` serves the numbered fresh pools of a run and renders the next one in a
+background thread while the current one trains (rendering and lifting took ~25% of a
+1-thread step).
+"""
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Callable, Sequence
+
+import torch
+
+from minic3dm.sampling import BatchSampler, check_samples, instance_ids, inverse_propensity_weights
+from minic3dm.teacher import lift
+
+FRESH_SEED_BASE = 10**9
+"""Fresh pools are rendered with seeds from here up (``fresh_seed``); keep held-out sets
+below it so that they never coincide with a training pool."""
+
+
+def synthetic_source(category, image_size: int = 64, **options) -> Callable[[int, int], Sequence[dict]]:
+    """A ``fresh_source`` rendering new samples of a ``data_synth`` category (name or Category).
+
+    ``source(n, seed)`` returns ``data_synth.make_dataset(category, n, seed, image_size,
+    **options)``: n new instances, one image each.
+    """
+    from data_synth import make_dataset  # the synthetic world is needed only by this source
+
+    def source(n: int, seed: int) -> Sequence[dict]:
+        return make_dataset(category, n, seed, image_size=image_size, progress=False, **options)
+
+    return source
+
+
+class TrainingPool:
+    """The samples being trained on, their teacher targets, and a ``BatchSampler`` over them.
+
+    Args:
+        samples: sequence of N sample dicts (``check_samples``).
+        alpha_star: (N, D) and R_star: (N, 3, 3), the teacher targets of the samples.
+        batch_size: B; seed: seeds the sampler.
+        inverse_propensity: weight by ``inverse_propensity_weights(R_star, bins)``; else uniform.
+        bins: azimuth histogram bins (App. A: 16).
+    """
+
+    def __init__(self, samples: Sequence[dict], alpha_star: torch.Tensor, R_star: torch.Tensor, batch_size: int,
+                 seed: int, inverse_propensity: bool = True, bins: int = 16):
+        self.samples, self.alpha_star, self.R_star = samples, alpha_star, R_star
+        weights = (inverse_propensity_weights(R_star, bins) if inverse_propensity
+                   else torch.ones(len(samples), dtype=torch.float64))
+        self.ids = instance_ids(samples)
+        self.sampler = BatchSampler(weights, self.ids, batch_size, seed)
+
+
+def fresh_seed(run_seed: int, refresh: int) -> int:
+    """The render seed of fresh pool number ``refresh`` of a run seeded ``run_seed``."""
+    return FRESH_SEED_BASE + 100_000 * run_seed + refresh
+
+
+def fresh_pool(source: Callable[[int, int], Sequence[dict]], n: int, seed: int, teacher, camera: str,
+               **pool_options) -> TrainingPool:
+    """A pool of the samples rendered by ``source(n, seed)``, targets from ``teacher.predict``;
+    samples the teacher cannot lift (too few visible keypoints, ``teacher.lift``) are left out.
+
+    Args:
+        source: the renderer (``synthetic_source``); n: pool size; seed: its seed.
+        teacher: a fitted teacher with ``predict``; camera: the expected camera model.
+        **pool_options: ``batch_size``, ``inverse_propensity``, ``bins`` of ``TrainingPool``.
+    """
+    samples = source(n, seed)
+    check_samples(samples, "fresh_source(...)")
+    if samples[0]["camera"] != camera:
+        raise ValueError(f"fresh_source renders camera {samples[0]['camera']!r}, the dataset has {camera!r}")
+    lifted = lift(teacher, samples)
+    alpha_star, R_star = lifted.alpha.detach().float().cpu(), lifted.R.detach().float().cpu()
+    keep = lifted.fitted.cpu()
+    if not bool(keep.all()):  # frames with too few visible keypoints have no targets (teacher.lift)
+        samples = [samples[int(i)] for i in keep.nonzero()[:, 0]]
+        alpha_star, R_star = alpha_star[keep], R_star[keep]
+    return TrainingPool(samples, alpha_star, R_star, seed=seed, **pool_options)
+
+
+class FreshPools:
+    """The fresh pools of one run, pool ``r`` seeded ``fresh_seed(run_seed, r)``, prefetched.
+
+    ``get(r)`` returns pool r and starts rendering pool r + 1 in a background thread, so that
+    on a multi-core CPU the renderer and ``teacher.predict`` run while the model trains.
+    A pool depends only on its seed, so prefetching changes no number (same seed, same run),
+    and a resumed run asks for its pool number like any other.
+
+    Args:
+        source, n, teacher, camera, **pool_options: as ``fresh_pool``.
+        run_seed: the run's seed (``TrainConfig.seed``).
+    """
+
+    def __init__(self, source: Callable[[int, int], Sequence[dict]], n: int, run_seed: int, teacher, camera: str,
+                 **pool_options):
+        self.source, self.n, self.run_seed, self.teacher, self.camera = source, n, run_seed, teacher, camera
+        self.pool_options = pool_options
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fresh-pool")
+        self._next: tuple[int, Future] | None = None
+
+    def _render(self, refresh: int) -> TrainingPool:
+        return fresh_pool(self.source, self.n, fresh_seed(self.run_seed, refresh), self.teacher, self.camera,
+                          **self.pool_options)
+
+    def get(self, refresh: int, prefetch: bool = True) -> TrainingPool:
+        """Pool number ``refresh`` (>= 0); with ``prefetch``, starts rendering ``refresh + 1``
+        (pass False for the last pool of a run, so that nothing is rendered in vain)."""
+        if isinstance(refresh, bool) or not (isinstance(refresh, int) and refresh >= 0):
+            raise ValueError(f"refresh must be an int >= 0, got {refresh!r}")
+        if self._next is not None and self._next[0] == refresh:
+            pool = self._next[1].result()  # re-raises an error of the background render
+        else:
+            if self._next is not None:
+                self._next[1].cancel()
+            pool = self._render(refresh)
+        self._next = (refresh + 1, self._executor.submit(self._render, refresh + 1)) if prefetch else None
+        return pool
+
+    def close(self) -> None:
+        """Waits for a render still running (drops one not started) and stops the thread."""
+        self._executor.shutdown(wait=True, cancel_futures=True)
+        self._next = None

@@ -1,0 +1,70 @@
+"""One training step's loss terms (Eq. 19's summands): which loss of ``minic3dm.losses`` reads what.
+
+``loss_terms`` hands each term of non-zero weight its inputs from the model's output, the batch
+and the teacher's targets: the prior (Eq. 4) the keypoints and the teacher's alpha*, R*, B*; the
+projection term (Eq. 5 / App. C Eq. 16) the forward pass's X, R and t (t is solved once, in
+``C3DM.forward``); the perceptual min-k (Eqs. 6-7) the features of the batch's images; the
+embedding alignment (Eq. 8) kappa and R; the mask loss (Eq. 9) the basis B at sphere samples;
+the texture loss (Eq. 13) the network C on the mask pixels. ``train_c3dm`` sums them with
+``losses.total_loss``.
+"""
+from __future__ import annotations
+
+import torch
+
+from minic3dm.losses import (LossWeights, emb_align_loss, mask_loss, min_k_perceptual_loss, prior_loss,
+                             ray_projection_loss, reprojection_loss, sample_sphere, texture_loss)
+from minic3dm.model import C3DM, C3DMOutput
+
+
+def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tensor, R_star: torch.Tensor,
+               basis_star: torch.Tensor, weights: LossWeights, extractor, allowed: torch.Tensor,
+               generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Every term of Eq. (19) whose weight is non-zero, unweighted, keyed by ``losses.TERMS``.
+
+    Args:
+        model: the C3DM (its B and C networks are needed by the mask and texture losses).
+        out: ``model(images, masks, camera)`` on the batch.
+        batch: the collated batch (``collate``).
+        alpha_star: (B, D) and R_star: (B, 3, 3), the teacher targets of the batch.
+        basis_star: (K, 3, D+1) the teacher basis at the keypoints, layout of ``out.basis``.
+        weights: LossWeights; extractor: feature extractor of the appearance losses.
+        allowed: (B, B) bool, which images the min-k loss may compare.
+        generator: source of the mask loss's sphere samples and the min-k loss's pixel samples.
+
+    The inputs are trusted: the batch comes from samples checked at ``train_c3dm``
+    (``check_samples``), the teacher targets were checked there too, and ``out`` comes from
+    ``C3DM.forward``, which validates its own inputs; so the losses, and the networks B and C
+    they call, skip their argument checks (``check=False``). ``total_loss`` still refuses a
+    term that is not finite (a diverged step).
+    """
+    images, masks, K, cam = batch["image"], batch["mask"], out.K, out.camera_model
+    B = images.shape[0]
+    w = weights.term_weights(cam)
+    terms = {}
+    if w["pr"]:
+        terms["pr"] = prior_loss(out.basis, out.alpha, out.R, batch["keypoints"], batch["keypoint_visibility"],
+                                 basis_star.expand(B, -1, -1, -1), alpha_star, R_star, tuple(images.shape[-2:]),
+                                 weights.w_alpha, weights.w_R, weights.eps_pr, weights.w_basis, check=False)
+    if w["repro"]:
+        repro = ray_projection_loss if cam == "perspective" else reprojection_loss
+        eps = weights.eps_ray if cam == "perspective" else weights.eps_repro
+        terms["repro"] = repro(out.X, out.R, masks, K, eps, t=out.t, check=False).loss  # t solved once, in forward
+    if w["percep"]:
+        terms["percep"] = min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
+                                                weights.k, weights.eps_percep, allowed, n_pixels=weights.percep_pixels,
+                                                generator=generator, check=False)
+    if w["emb_align"]:
+        terms["emb_align"] = emb_align_loss(out.kappa, out.R, masks, check=False)
+    if w["mask"]:
+        kappa_s = sample_sphere(weights.mask_samples, generator).to(images.device)
+        terms["mask"] = mask_loss(model.B(kappa_s, check=False), out.alpha, out.R, out.t, masks, K, cam, weights.mask_radius,
+                                  check=False)
+    if w["tex"]:
+        first = slice(weights.tex_images)  # the batch's first tex_images draws
+        support = out.mask[first]  # C runs on the mask pixels only: texture_loss reads nothing else
+        texture_net = lambda kappa, beta: model.C(kappa, beta, support=support, check=False)
+        terms["tex"] = texture_loss(texture_net, out.kappa[first], out.beta[first], images[first], masks[first],
+                                    extractor, weights.w_tex_photo, weights.w_tex_percep, weights.eps_photo,
+                                    weights.eps_percep, check=False)
+    return terms
