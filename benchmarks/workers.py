@@ -29,8 +29,9 @@ def pool_map(fn: Callable, items: Sequence, workers: int, on_done: Callable[[obj
     try:
         futures = [pool.submit(fn, item) for item in items]
         for done in as_completed(futures):
+            result = done.result()  # re-raises a job's error as soon as it finishes
             if on_done is not None:
-                on_done(done.result())  # result() re-raises a job's error
+                on_done(result)
         results = [future.result() for future in futures]
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)

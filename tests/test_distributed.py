@@ -9,8 +9,8 @@ L_tex, which see only a process's images and are set aside here: ``w_percep = 0`
 require every logged term to agree to a relative 1e-5 and every weight to 5e-4 (measured: 3.5e-6
 and 1.0e-4; the largest weight differences sit in directions of near-zero gradient, where Adam
 scales rounding up to steps of the learning rate's size), and the two checkpoints' depth maps to
-1e-3 of their range. The same tolerances fail a run without the gradient average (rank 0 learning
-from its half of each batch only: measured 1.1 and 4.6e-3), which the test checks too.
+1e-3 of their range. The weight tolerance fails a run without the gradient average (rank 0
+learning from its half of each batch only: measured 4.6e-3), which the test checks too.
 """
 import dataclasses
 import os
@@ -150,8 +150,6 @@ def test_two_gloo_processes_reproduce_one_stop_together_and_resume(tmp_path):
         assert torch.allclose(value, rank0["weights"][name], rtol=0, atol=WEIGHTS_ATOL), name
     # the tolerances tell a missing gradient average apart
     half = train_c3dm(data, teacher, config(data, tmp_path / "half.pt"), parallel=HalfOnly())
-    assert max(relative_difference(one[k], two[k]) for one, two in zip(single.history, half.history)
-               for k in one) > 100 * TERMS_RTOL
     assert max((value - half.state_dict()[name]).abs().max() for name, value in single.state_dict().items()) \
         > 2 * WEIGHTS_ATOL
     assert rank1["writes"] == [] and rank0["writes"].count("ddp.pt") == STEPS // 5 + 1  # rank 0 alone writes

@@ -132,7 +132,6 @@ def test_projection_losses_solve_the_translation_of_the_forward_pass(camera_mode
     assert torch.equal(t[:, :n], forward_t[:, :n])
 
 
-
 @pytest.mark.parametrize("camera_model", ["orthographic", "perspective"])
 def test_projection_losses_read_a_given_translation(camera_model):
     """Training hands the forward pass's t to the losses (``t=out.t``): at that t the loss is the
@@ -149,6 +148,7 @@ def test_projection_losses_read_a_given_translation(camera_model):
     assert fn(X, R, masks, K, 0.5, t=forward_t + torch.tensor([0.2, -0.1, 0.0])).loss > solved.loss + 1e-3
     with pytest.raises(ValueError, match="t must"):
         fn(X, R, masks, K, 0.5, t=forward_t[:1])
+
 
 def test_naive_gradient_explodes_near_camera_plane_ray_gradient_stays_bounded():
     # Pixel (1, 1) has ray (-0.5, -0.5, 1); put its point at depth z, 0.3 off the ray in x, while

@@ -11,13 +11,13 @@ import torch
 
 from data_synth import get_category, make_dataset, view_rotation
 from minic3dm.features import FilterBankFeatures
-from minic3dm.losses import LossWeights, texture_loss
+from minic3dm.losses import LossWeights, ray_projection_loss, texture_loss
 from minic3dm.model import CameraSpec
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo
 from minic3dm import recipes
 from minic3dm.pools import FreshPools, fresh_pool, fresh_seed, synthetic_source
-from minic3dm.sampling import (BatchSampler, allowed_pairs, azimuths, check_samples, collate, inverse_propensity_weights,
-                               up_axis)
+from minic3dm.sampling import (BatchSampler, allowed_pairs, azimuths, check_samples, collate,
+                               inverse_propensity_weights, up_axis)
 from minic3dm.checkpoint import load_checkpoint
 from minic3dm.train import TrainConfig, default_model_config, loss_terms, train_c3dm
 
@@ -87,6 +87,19 @@ def test_texture_loss_on_the_first_tex_images_of_the_batch(trained, car):
         with pytest.raises(ValueError, match="tex_images"):
             LossWeights(tex_images=bad)
 
+
+
+def test_projection_term_reads_the_translation_of_the_forward_pass(trained, car):
+    """``loss_terms`` hands L_repro the t that ``C3DM.forward`` solved (once per step): at that t
+    the term is the loss that solves t itself, and with t moved the term moves with it."""
+    batch = collate(car.data, torch.arange(4), torch.device("cpu"))
+    out = trained(batch["image"], batch["mask"], CameraSpec("perspective", batch["intrinsics"]))
+    weights = LossWeights(w_pr=0.0, w_repro=1.0, w_percep=0.0, w_emb_align=0.0, w_mask=0.0, w_tex_photo=0.0,
+                          w_tex_percep=0.0)
+    repro = lambda o: float(loss_terms(trained, o, batch, None, None, None, weights, None, None, None)["repro"])
+    solved = ray_projection_loss(out.X, out.R, batch["mask"], out.K, weights.eps_ray).loss
+    assert repro(out) == pytest.approx(float(solved), rel=1e-6)
+    assert repro(dataclasses.replace(out, t=out.t + torch.tensor([0.2, -0.1, 0.0]))) > repro(out) + 1e-4
 
 def test_min_k_term_trains_phi_b_and_the_heads(trained, car):
     """The paper's min-k term (every loss is backpropagated): with the solved translation held

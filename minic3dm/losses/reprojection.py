@@ -9,8 +9,8 @@ the pixels (Eq. 5's min over t, App. C Eq. 17) and the gradient flows through th
 X and R (Sec. 3.2). ``solve_translation`` is that solve; ``C3DM.forward`` calls it once per
 step (``C3DMOutput.t``), and training hands that t to the two losses here as well as to the
 losses of Eqs. 6 and 9 (``t=out.t``). Called without t, the losses solve it the same way from
-their own X and R and return it (the same value: the forward's orthographic t_z is one that no
-orthographic projection reads).
+their own X and R and return it (the same t_x, t_y; the orthographic t_z, 0 here and
+``ortho_distance`` in the forward pass, is read by no projection).
 
 Averaging: pseudo-Huber per pixel, mean over the mask pixels of each image, mean over the
 batch (each image counts the same whatever its mask area; Eq. 5 writes a sum).
@@ -28,11 +28,12 @@ from minic3dm.validation import check_float
 
 
 class ProjectionLoss(NamedTuple):
-    """A projection loss and the translation it solved for.
+    """A projection loss and the translation it was computed at.
 
     Attributes:
         loss: () scalar, mean over the batch.
-        t: (B, 3) translation, differentiable w.r.t. the points and R.
+        t: (B, 3) the translation given to the loss, or the one it solved for (then
+            differentiable w.r.t. the points and R).
     """
 
     loss: torch.Tensor
@@ -168,6 +169,7 @@ def naive_perspective_reprojection_loss(X: torch.Tensor, R: torch.Tensor, t: tor
         () scalar, mean over mask pixels and batch.
     """
     check_eps(eps)
-    X_rot, y, w = _pose_inputs(X, R, masks, K, True, t)
+    X_rot, y, w = _pose_inputs(X, R, masks, K, check=True)
+    check_float(t, "t", (X.shape[0], 3), f"(B, 3) with B = {X.shape[0]}")
     y_hat = geometry.project_perspective(X_rot + t[:, None], K, check=False)
     return _masked_mean(geometry.pseudo_huber(y_hat - y, eps, check=False), w)

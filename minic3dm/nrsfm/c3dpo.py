@@ -6,7 +6,7 @@ learns a shape basis ``B`` (mean + D deformation shapes), and for every image th
 
     keypoints_3d = R (B_0 + sum_d alpha_d B_d) + t        (camera frame)
 
-projects onto the keypoints. Two stages:
+projects onto the keypoints. Three stages:
 
 1. **C3DPO** (Novotny et al. 2019, ``c3dpo_stage1``): the networks of ``c3dpo_net`` trained with
    the losses of ``c3dpo_losses`` (reprojection or ray projection + canonicalisation), with in-plane
@@ -48,6 +48,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+
 from minic3dm.validation import check_device
 
 from .c3dpo_losses import network_input, translation

@@ -58,8 +58,8 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
         terms["emb_align"] = emb_align_loss(out.kappa, out.R, masks, check=False)
     if w["mask"]:
         kappa_s = sample_sphere(weights.mask_samples, generator).to(images.device)
-        terms["mask"] = mask_loss(model.B(kappa_s, check=False), out.alpha, out.R, out.t, masks, K, cam, weights.mask_radius,
-                                  check=False)
+        terms["mask"] = mask_loss(model.B(kappa_s, check=False), out.alpha, out.R, out.t, masks, K, cam,
+                                  weights.mask_radius, check=False)
     if w["tex"]:
         first = slice(weights.tex_images)  # the batch's first tex_images draws
         support = out.mask[first]  # C runs on the mask pixels only: texture_loss reads nothing else
