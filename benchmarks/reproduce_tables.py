@@ -1,6 +1,6 @@
 """The paper's Tables 1-2 and Figures 4-5 on synthetic data, at fixed step budgets, in one command.
 
-    python benchmarks/reproduce_tables.py             # car and face, 3 seeds, 500 steps per run (~60 min, 2 cores)
+    python benchmarks/reproduce_tables.py             # car and face, 3 seeds, 500 steps per run (75-100 min, 2 cores)
     python benchmarks/reproduce_tables.py --quick     # the same code path: 2 seeds, tiny sets and runs (< 10 min)
     python benchmarks/reproduce_tables.py --results   # also write its section of benchmarks/RESULTS.md
 
@@ -282,7 +282,8 @@ def figures(results: list[dict], s: Settings, folder: Path) -> list[Path]:
     return paths
 
 
-def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minutes: float, quick: bool) -> str:
+def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minutes: float, quick: bool,
+           made_at: str) -> str:
     """The section's text: Table 1, Table 2, the targets, the figures, the run."""
     parts = ["### Table 1 analogue: ablations (mean ± sd over seeds)", table1(results, s), "",
              "### Table 2 analogue: C3DM against the baselines (mean ± sd over seeds)",
@@ -296,7 +297,7 @@ def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minu
                        for p in paths)]
     teacher = np.mean([r["teacher_minutes"] for r in results])
     runs = [run for r in results for run in r["runs"]]
-    parts += ["", "### Run", ""] + provenance("benchmarks/reproduce_tables.py", s.threads) + [
+    parts += ["", "### Run", ""] + provenance("benchmarks/reproduce_tables.py", s.threads, made_at) + [
         f"- {'QUICK settings (a smoke test, not results); ' if quick else ''}categories {', '.join(s.categories)}; "
         f"seeds {', '.join(map(str, s.seeds))}; {s.steps} steps per run (fixed); recipes (minic3dm.recipes)"
         + (f" with {s.recipe}" if s.recipe else "") + f"; held-out protocol: {s.protocol.n_test} images, "
@@ -338,6 +339,7 @@ def main():
         parser.error("argument --seeds: seeds must be >= 0")
     folder = (args.results.parent if args.results else Path(tempfile.mkdtemp(prefix="minic3dm_tables_"))) / "figures"
 
+    made_at = commit()  # before this run writes its figures into the working tree
     start = time.monotonic()
     jobs = [(name, seed, s) for name in s.categories for seed in s.seeds]
     finished = []
@@ -348,10 +350,9 @@ def main():
 
     results = pool_map(run_job, jobs, s.workers, on_done=report_done)
     paths = figures(results, s, folder)
-    text = report(results, s, paths, folder.parent, (time.monotonic() - start) / 60, args.quick)
+    text = report(results, s, paths, folder.parent, (time.monotonic() - start) / 60, args.quick, made_at)
     print(text)
     if args.results:
-        made_at = commit()  # before the writes below change the working tree
         write_section(args.results, SECTION, text)
         tables = args.results.parent / TABLES_JSON
         write_text(tables, json.dumps(tables_json(results, s, args.quick, made_at), indent=1) + "\n")

@@ -40,15 +40,16 @@ def command(script: str) -> str:
     return shlex.join(["python", script, *sys.argv[1:]])
 
 
-def provenance(script: str, threads: int) -> list[str]:
-    """Markdown bullet lines: command, commit, date, machine (CPU, cores, torch and numpy, threads, load).
+def provenance(script: str, threads: int, made_at: str | None = None) -> list[str]:
+    """Markdown bullet lines: command, commit (``made_at``, else ``commit()`` now), date, machine (CPU,
+    cores, torch and numpy, threads, load).
 
     The library versions belong to the machine: a fixed seed gives the same numbers on one machine
     and install, while another CPU or numpy build rounds differently and a long training run
     amplifies that (``benchmarks/RESULTS.md``, "C3DM: car")."""
     load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
     return [f"- command: `{command(script)}`",
-            f"- commit {commit()}, {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}",
+            f"- commit {made_at or commit()}, {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}",
             f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
             f"torch {torch.__version__}, numpy {numpy.__version__}, {threads} torch thread(s); "
             f"load average at the end {load}"]
