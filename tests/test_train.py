@@ -93,13 +93,15 @@ def test_projection_term_reads_the_translation_of_the_forward_pass(trained, car)
     """``loss_terms`` hands L_repro the t that ``C3DM.forward`` solved (once per step): at that t
     the term is the loss that solves t itself, and with t moved the term moves with it."""
     batch = collate(car.data, torch.arange(4), torch.device("cpu"))
-    out = trained(batch["image"], batch["mask"], CameraSpec("perspective", batch["intrinsics"]))
     weights = LossWeights(w_pr=0.0, w_repro=1.0, w_percep=0.0, w_emb_align=0.0, w_mask=0.0, w_tex_photo=0.0,
                           w_tex_percep=0.0)
     repro = lambda o: float(loss_terms(trained, o, batch, None, None, None, weights, None, None, None)["repro"])
-    solved = ray_projection_loss(out.X, out.R, batch["mask"], out.K, weights.eps_ray).loss
-    assert repro(out) == pytest.approx(float(solved), rel=1e-6)
-    assert repro(dataclasses.replace(out, t=out.t + torch.tensor([0.2, -0.1, 0.0]))) > repro(out) + 1e-4
+    with torch.no_grad():
+        out = trained(batch["image"], batch["mask"], CameraSpec("perspective", batch["intrinsics"]))
+        solved = float(ray_projection_loss(out.X, out.R, batch["mask"], out.K, weights.eps_ray).loss)
+        assert repro(out) == pytest.approx(solved, rel=1e-6)
+        assert repro(dataclasses.replace(out, t=out.t + torch.tensor([0.2, -0.1, 0.0]))) > repro(out) + 1e-4
+
 
 def test_min_k_term_trains_phi_b_and_the_heads(trained, car):
     """The paper's min-k term (every loss is backpropagated): with the solved translation held
