@@ -11,9 +11,10 @@ Per category and seed (one job; ``--workers`` jobs run side by side, one torch t
 2. C3DM runs, each the recipe for exactly ``steps`` steps (the same for every row, so rows
    compare; the recipe's own budget is larger, ``--steps`` sets another): Table 1's variants
    (the full recipe and one loss off at a time; "no basis" switches off the first term of
-   Eq. 4 only, ``LossWeights.w_basis = 0``), a rigid C3DM (D = 0, trained under
-   ``rigid_teacher``) for Table 2, and for Fig. 4 (``fig4_category``, ``fig4_seeds``) C3DM
-   under teachers of other D.
+   Eq. 4 only, ``LossWeights.w_basis = 0``), which train on the same fresh pools (a
+   ``PoolCache``: each pool rendered and lifted once), and a rigid C3DM (D = 0, trained under
+   ``rigid_teacher``) for Table 2. Fig. 4's C3DM under teachers of other D (``fig4_category``,
+   ``fig4_seeds``, ``fig4_D``) are jobs of their own, one per teacher.
 3. Every model is scored by the protocol (``score_model``: d_depth, d_pcl, F-score, canonical-map
    error); the full model's predicted poses place the baselines (``score_baselines``: the ones
    a user could build, then the oracles that use the true mean shape).
@@ -50,6 +51,7 @@ from minic3dm.evaluate import ICPSettings, rigid_teacher  # noqa: E402
 from minic3dm.evaluate import protocol as P  # noqa: E402
 from minic3dm.io import save_figure, write_text  # noqa: E402
 from minic3dm.nrsfm import C3DPOConfig  # noqa: E402
+from minic3dm.pools import PoolCache  # noqa: E402
 from minic3dm.train import train_c3dm  # noqa: E402
 from results_page import command, commit, provenance, write_section  # noqa: E402
 from workers import pool_map  # noqa: E402
@@ -115,48 +117,74 @@ def variants(name: str) -> list[str]:
     return [v for v in VARIANTS if v != "no mask" or uses_mask]
 
 
-def train(recipe: recipes.Recipe, teacher, data, seed: int) -> tuple[object, dict]:
-    """One run of the recipe under ``teacher``: (model, {"steps", "minutes"})."""
+def train(recipe: recipes.Recipe, teacher, data, seed: int, source=None,
+          cache: PoolCache | None = None) -> tuple[object, dict]:
+    """One run of the recipe under ``teacher``: (model, {"steps", "minutes"}); ``source`` and
+    ``cache``: the fresh samples' renderer and a ``PoolCache`` shared with other runs, if any."""
     config = recipe.train_config(data[0], teacher, seed=seed, progress=False)
     start = time.monotonic()
-    model = train_c3dm(data, teacher, config, fresh_source=recipe.fresh_source())
+    model = train_c3dm(data, teacher, config, fresh_source=source or recipe.fresh_source(), pool_cache=cache)
     return model, {"steps": len(model.history), "minutes": (time.monotonic() - start) / 60}
 
 
-def run_job(job: tuple[str, int, Settings]) -> dict:
-    """One (category, seed): the teacher, Table 1's variants, the rigid run, the baselines, Fig. 4's runs."""
-    name, seed, s = job
+def jobs(s: Settings) -> list[tuple]:
+    """The run's jobs, longest first: (category, seed, None, s) for the tables of one category and
+    seed, then (category, seed, D, s) for one of Fig. 4's teachers of other D."""
+    tables = [(name, seed, None, s) for name in sorted(s.categories, key=lambda n: -len(variants(n)))
+              for seed in s.seeds]
+    return tables + [(s.fig4_category, seed, D, s) for seed in s.fig4_seeds for D in s.fig4_D
+                     if s.fig4_category in s.categories]
+
+
+def run_job(job: tuple) -> dict:
+    """One job of ``jobs``: Table 1's variants, the rigid run and the baselines of (category, seed),
+    or (D given) the C3DM run of Fig. 4 under a teacher of basis size D."""
+    name, seed, D, s = job
     torch.set_num_threads(s.threads)
     recipe, category = job_recipe(name, s), get_category(name)
     teacher_config = None if s.teacher_steps is None else C3DPOConfig(n_steps=s.teacher_steps,
                                                                       n_refine_steps=s.teacher_steps)
     data, test = P.synthetic_split(category, recipe.n_train, seed, recipe.image_size, s.protocol)
     start = time.monotonic()
-    teacher = recipe.fit_teacher(data, seed, config=teacher_config)
-    out = {"category": name, "seed": seed, "teacher_minutes": (time.monotonic() - start) / 60, "table1": {},
-           "fig4": {}, "runs": []}
+    teacher = recipe.fit_teacher(data, seed, n_basis=D, config=teacher_config)
+    out = {"category": name, "seed": seed, "D": D, "teacher_minutes": (time.monotonic() - start) / 60,
+           "table1": {}, "runs": []}
     held = P.HeldOut(data, test, teacher, category, s.protocol)
 
-    def scored(variant_recipe, run_teacher, row_name, run_held=held):
-        model, run = train(variant_recipe, run_teacher, data, seed)
-        outputs = P.model_outputs(model, run_held)
+    def scored(run_recipe, run_teacher, row_name, source=None, cache=None):
+        model, run = train(run_recipe, run_teacher, data, seed, source, cache)
+        outputs = P.model_outputs(model, held)
         out["runs"].append(run)
         print(f"[{name} seed {seed}] {row_name}: {run['steps']} steps in {run['minutes']:.1f} min", flush=True)
-        return {**P.score_model(model, run_held, row_name, outputs), **run}, outputs
+        return {**P.score_model(model, held, row_name, outputs), **run}, outputs
 
+    if D is not None:
+        out["fig4"], _ = scored(recipe, teacher, f"C3DM, D = {D}")
+        return out
+    source = recipe.fresh_source()  # the variants train on the same fresh pools: rendered and lifted once
+    cache = PoolCache(source, teacher) if source is not None else None
     for variant in variants(name):
-        out["table1"][variant], outputs = scored(recipe.with_weights(**VARIANTS[variant]), teacher, variant)
+        out["table1"][variant], outputs = scored(recipe.with_weights(**VARIANTS[variant]), teacher, variant,
+                                                 source, cache)
         if variant == "full":
             full_outputs = outputs
+    del cache
     rigid, _ = scored(recipe, rigid_teacher(teacher), P.RIGID)
     out["table2"] = [{**out["table1"]["full"], "method": P.C3DM}, rigid] + P.score_baselines(held, full_outputs)
-    if name == s.fig4_category and seed in s.fig4_seeds:
-        out["fig4"] = {0: rigid, recipe.n_basis: out["table1"]["full"]}
-        for D in s.fig4_D:
-            other = recipe.fit_teacher(data, seed, n_basis=D, config=teacher_config)
-            out["fig4"][D], _ = scored(recipe, other, f"C3DM, D = {D}",
-                                       P.HeldOut(data, test, other, category, s.protocol))
     return out
+
+
+def with_fig4(done: list[dict], s: Settings) -> list[dict]:
+    """The tables jobs, each with its Fig. 4 points {D: row} (0: the rigid run, the recipe's D:
+    the full run, the other D: their own jobs; empty where the seed is not one of Fig. 4's)."""
+    results = [r for r in done if r["D"] is None]
+    for r in results:
+        others = {o["D"]: o["fig4"] for o in done
+                  if o["D"] is not None and (o["category"], o["seed"]) == (r["category"], r["seed"])}
+        rows = {row["method"]: row for row in r["table2"]}
+        r["fig4"] = {0: rows[P.RIGID], job_recipe(r["category"], s).n_basis: r["table1"]["full"], **others} \
+            if others else {}
+    return results
 
 
 # ----------------------------------------------------------------------------- tables
@@ -283,8 +311,8 @@ def figures(results: list[dict], s: Settings, folder: Path) -> list[Path]:
 
 
 def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minutes: float, quick: bool,
-           made_at: str) -> str:
-    """The section's text: Table 1, Table 2, the targets, the figures, the run."""
+           made_at: str, done: list[dict]) -> str:
+    """The section's text: Table 1, Table 2, the targets, the figures, the run (``done``: every job)."""
     parts = ["### Table 1 analogue: ablations (mean ± sd over seeds)", table1(results, s), "",
              "### Table 2 analogue: C3DM against the baselines (mean ± sd over seeds)",
              table2_side_by_side(results, s), ""]
@@ -295,14 +323,14 @@ def report(results: list[dict], s: Settings, paths: list[Path], base: Path, minu
     parts += ["", "### Figures", ""]
     parts += [" ".join(f"![{p.stem}]({p.relative_to(base).as_posix() if p.is_relative_to(base) else p})"
                        for p in paths)]
-    teacher = np.mean([r["teacher_minutes"] for r in results])
-    runs = [run for r in results for run in r["runs"]]
+    teacher = np.mean([r["teacher_minutes"] for r in done])
+    runs = [run for r in done for run in r["runs"]]
     parts += ["", "### Run", ""] + provenance("benchmarks/reproduce_tables.py", s.threads, made_at) + [
         f"- {'QUICK settings (a smoke test, not results); ' if quick else ''}categories {', '.join(s.categories)}; "
         f"seeds {', '.join(map(str, s.seeds))}; {s.steps} steps per run (fixed); recipes (minic3dm.recipes)"
         + (f" with {s.recipe}" if s.recipe else "") + f"; held-out protocol: {s.protocol.n_test} images, "
         f"d_pcl on {s.protocol.pcl_images}",
-        f"- {len(results)} jobs on {s.workers} worker(s) x {s.threads} thread(s): whole run {minutes:.1f} min wall; "
+        f"- {len(done)} jobs on {s.workers} worker(s) x {s.threads} thread(s): whole run {minutes:.1f} min wall; "
         f"teacher fit {teacher:.1f} min, {len(runs)} C3DM runs of {np.mean([r['minutes'] for r in runs]):.1f} min "
         f"({np.mean([r['steps'] for r in runs]):.0f} steps) on average"]
     return "\n".join(parts)
@@ -341,16 +369,18 @@ def main():
 
     made_at = commit()  # before this run writes its figures into the working tree
     start = time.monotonic()
-    jobs = [(name, seed, s) for name in s.categories for seed in s.seeds]
-    finished = []
+    todo, finished = jobs(s), []
 
     def report_done(r: dict) -> None:
         finished.append(r)
-        print(f"done: {r['category']} seed {r['seed']} ({len(finished)} of {len(jobs)})", flush=True)
+        what = "" if r["D"] is None else f" (Fig. 4, D = {r['D']})"
+        print(f"done: {r['category']} seed {r['seed']}{what} ({len(finished)} of {len(todo)})", flush=True)
 
-    results = pool_map(run_job, jobs, s.workers, on_done=report_done)
+    done = pool_map(run_job, todo, s.workers, on_done=report_done)
+    results = with_fig4(done, s)
     paths = figures(results, s, folder)
-    text = report(results, s, paths, folder.parent, (time.monotonic() - start) / 60, args.quick, made_at)
+    text = report(results, s, paths, folder.parent, (time.monotonic() - start) / 60, args.quick, made_at,
+                  done)
     print(text)
     if args.results:
         write_section(args.results, SECTION, text)

@@ -6,10 +6,12 @@ either the training set with the teacher's own fit, or (``fresh_pool``) samples 
 by a ``fresh_source`` with targets from ``teacher.lift`` (``teacher.predict`` on their keypoints).
 ``FreshPools`` serves the numbered fresh pools of a run and renders the next one in a
 background thread while the current one trains (rendering and lifting took ~25% of a
-1-thread step).
+1-thread step). A ``PoolCache`` keeps the lifted pools for the next run that trains on the
+same ones (a benchmark's ablations), so that each pool is rendered and lifted once.
 """
 from __future__ import annotations
 
+import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Sequence
 
@@ -63,15 +65,26 @@ def fresh_seed(run_seed: int, refresh: int) -> int:
 
 
 def fresh_pool(source: Callable[[int, int], Sequence[dict]], n: int, seed: int, teacher, camera: str,
-               **pool_options) -> TrainingPool:
+               cache: PoolCache | None = None, **pool_options) -> TrainingPool:
     """A pool of the samples rendered by ``source(n, seed)``, targets from ``teacher.predict``;
     samples the teacher cannot lift (too few visible keypoints, ``teacher.lift``) are left out.
 
     Args:
         source: the renderer (``synthetic_source``); n: pool size; seed: its seed.
         teacher: a fitted teacher with ``predict``; camera: the expected camera model.
+        cache: a ``PoolCache`` of this source and teacher, or None (render and lift here).
         **pool_options: ``batch_size``, ``inverse_propensity``, ``bins`` of ``TrainingPool``.
     """
+    if cache is not None:
+        cache.check(source, teacher)
+        return TrainingPool(*cache.lifted(n, seed, camera), seed=seed, **pool_options)
+    return TrainingPool(*lifted_samples(source, n, seed, teacher, camera), seed=seed, **pool_options)
+
+
+def lifted_samples(source: Callable[[int, int], Sequence[dict]], n: int, seed: int, teacher,
+                   camera: str) -> tuple[list[dict], torch.Tensor, torch.Tensor]:
+    """The samples of ``source(n, seed)`` the teacher can lift, with their targets: (samples,
+    alpha* (N', D), R* (N', 3, 3)), N' <= n; arguments as ``fresh_pool``."""
     samples = source(n, seed)
     check_samples(samples, "fresh_source(...)")
     if samples[0]["camera"] != camera:
@@ -82,7 +95,45 @@ def fresh_pool(source: Callable[[int, int], Sequence[dict]], n: int, seed: int, 
     if not bool(keep.all()):  # frames with too few visible keypoints have no targets (teacher.lift)
         samples = [samples[int(i)] for i in keep.nonzero()[:, 0]]
         alpha_star, R_star = alpha_star[keep], R_star[keep]
-    return TrainingPool(samples, alpha_star, R_star, seed=seed, **pool_options)
+    return list(samples), alpha_star, R_star
+
+
+class PoolCache:
+    """The lifted fresh pools of one source and one teacher, kept for every run that asks again.
+
+    Runs that differ only in what they learn (a benchmark's ablations: other loss weights or
+    network options, the same run seed, source, pool size and teacher) train on the same
+    fresh pools. Handing each of them the same cache (``train_c3dm(..., pool_cache=cache)``)
+    renders and lifts each pool once; a later run gets the same samples and targets and a new
+    sampler with the same seed, so its numbers are the ones it would have without the cache.
+    The pools stay in memory while the cache lives (one pool: n samples).
+
+    Args:
+        source: the renderer (``synthetic_source``) and teacher: the fitted teacher that the
+            runs share; ``check`` refuses any other.
+    """
+
+    def __init__(self, source: Callable[[int, int], Sequence[dict]], teacher):
+        self.source, self.teacher = source, teacher
+        self._pools: dict[tuple[int, int, str], tuple] = {}
+        self._lock = threading.Lock()  # FreshPools asks from its background thread too
+
+    def check(self, source, teacher) -> None:
+        """Raises ValueError unless ``source`` and ``teacher`` are the very objects of this cache."""
+        if source is not self.source or teacher is not self.teacher:
+            raise ValueError("pool_cache holds the pools of another fresh_source or teacher: make one "
+                             "PoolCache(fresh_source, teacher) per pair and pass that same source and teacher")
+
+    def lifted(self, n: int, seed: int, camera: str) -> tuple[list[dict], torch.Tensor, torch.Tensor]:
+        """``lifted_samples(source, n, seed, teacher, camera)``, computed on the first call only."""
+        key = (n, seed, camera)
+        with self._lock:
+            if key not in self._pools:
+                self._pools[key] = lifted_samples(self.source, n, seed, self.teacher, camera)
+            return self._pools[key]
+
+    def __len__(self) -> int:
+        return len(self._pools)
 
 
 class FreshPools:
@@ -94,20 +145,22 @@ class FreshPools:
     and a resumed run asks for its pool number like any other.
 
     Args:
-        source, n, teacher, camera, **pool_options: as ``fresh_pool``.
+        source, n, teacher, camera, cache, **pool_options: as ``fresh_pool``.
         run_seed: the run's seed (``TrainConfig.seed``).
     """
 
     def __init__(self, source: Callable[[int, int], Sequence[dict]], n: int, run_seed: int, teacher, camera: str,
-                 **pool_options):
+                 cache: PoolCache | None = None, **pool_options):
+        if cache is not None:
+            cache.check(source, teacher)
         self.source, self.n, self.run_seed, self.teacher, self.camera = source, n, run_seed, teacher, camera
-        self.pool_options = pool_options
+        self.cache, self.pool_options = cache, pool_options
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fresh-pool")
         self._next: tuple[int, Future] | None = None
 
     def _render(self, refresh: int) -> TrainingPool:
         return fresh_pool(self.source, self.n, fresh_seed(self.run_seed, refresh), self.teacher, self.camera,
-                          **self.pool_options)
+                          cache=self.cache, **self.pool_options)
 
     def get(self, refresh: int, prefetch: bool = True) -> TrainingPool:
         """Pool number ``refresh`` (>= 0); with ``prefetch``, starts rendering ``refresh + 1``

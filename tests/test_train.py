@@ -15,7 +15,7 @@ from minic3dm.losses import LossWeights, ray_projection_loss, texture_loss
 from minic3dm.model import CameraSpec
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo
 from minic3dm import recipes
-from minic3dm.pools import FreshPools, fresh_pool, fresh_seed, synthetic_source
+from minic3dm.pools import FreshPools, PoolCache, fresh_pool, fresh_seed, synthetic_source
 from minic3dm.sampling import (BatchSampler, allowed_pairs, azimuths, check_samples, collate,
                                inverse_propensity_weights, up_axis)
 from minic3dm.checkpoint import load_checkpoint
@@ -171,9 +171,8 @@ def test_sgd_is_app_a_optimiser_with_momentum(car, tmp_path):
     assert runs["sgd"].history[1:] != runs["adam"].history[1:]  # the first step's loss precedes any update
 
 
-@pytest.mark.slow
-def test_fresh_pools_with_a_c3dpo_teacher_resume_exactly(tmp_path):
-    """Fresh samples rendered every 2 steps, teacher targets from C3DPO's predict (orthographic)."""
+def sphere_with_a_c3dpo_teacher():
+    """(category, 16 orthographic sphere images, a C3DPO teacher of D = 1 fitted in 20 steps)."""
     category = get_category("sphere")
     data = make_dataset(category, 16, seed=5, image_size=32)
     K = torch.from_numpy(data.arrays["intrinsics"])
@@ -181,6 +180,13 @@ def test_fresh_pools_with_a_c3dpo_teacher_resume_exactly(tmp_path):
     teacher = fit_c3dpo((kp - K[:, None, :2, 2]) / K[:, None, [0], [0]], torch.from_numpy(
         data.arrays["keypoint_visibility"]), config=C3DPOConfig(n_basis=1, hidden=16, n_layers=1, n_steps=20,
                                                                 batch_size=16, n_refine_steps=10), progress=False)
+    return category, data, teacher
+
+
+@pytest.mark.slow
+def test_fresh_pools_with_a_c3dpo_teacher_resume_exactly(tmp_path):
+    """Fresh samples rendered every 2 steps, teacher targets from C3DPO's predict (orthographic)."""
+    category, data, teacher = sphere_with_a_c3dpo_teacher()
     source = synthetic_source(category, image_size=32)
     config = lambda steps, path: tiny_config(data, 1, max_steps=steps, fresh_pool=6, fresh_every=2,
                                              checkpoint_path=str(path))
@@ -190,6 +196,36 @@ def test_fresh_pools_with_a_c3dpo_teacher_resume_exactly(tmp_path):
     assert len(straight.history) == 5 and resumed.history == straight.history
     for name, value in straight.state_dict().items():
         assert torch.equal(value, resumed.state_dict()[name]), name
+
+
+def test_runs_sharing_a_pool_cache_render_each_pool_once_with_the_same_numbers():
+    """Two runs of other loss weights on one PoolCache: the pools are rendered once, and each run
+    ends with the weights and losses it has without the cache."""
+    category, data, teacher = sphere_with_a_c3dpo_teacher()
+    synthetic, rendered = synthetic_source(category, image_size=32), []
+
+    def source(n, seed):
+        rendered.append(seed)
+        return synthetic(n, seed)
+
+    configs = [tiny_config(data, 1, max_steps=4, fresh_pool=6, fresh_every=2, weights=weights)
+               for weights in (LossWeights(mask_samples=100, percep_pixels=None),
+                               LossWeights(mask_samples=100, percep_pixels=None, w_percep=0.0))]
+    alone = [train_c3dm(data, teacher, config, fresh_source=source) for config in configs]
+    assert sorted(rendered) == sorted(2 * [fresh_seed(0, 0), fresh_seed(0, 1)])  # two pools per run
+    rendered.clear()
+    cache = PoolCache(source, teacher)
+    shared = [train_c3dm(data, teacher, config, fresh_source=source, pool_cache=cache) for config in configs]
+    assert sorted(rendered) == [fresh_seed(0, 0), fresh_seed(0, 1)] and len(cache) == 2  # once for both runs
+    assert alone[0].history != alone[1].history  # the two runs differ, and each as without the cache
+    for a, b in zip(alone, shared):
+        assert a.history == b.history
+        for name, value in a.state_dict().items():
+            assert torch.equal(value, b.state_dict()[name]), name
+    with pytest.raises(ValueError, match="pool_cache holds the pools of another fresh_source or teacher"):
+        train_c3dm(data, teacher, configs[0], fresh_source=synthetic, pool_cache=cache)
+    with pytest.raises(ValueError, match="pool_cache keeps fresh pools: it needs config.fresh_pool > 0"):
+        train_c3dm(data, teacher, tiny_config(data, 1), pool_cache=cache)
 
 
 def test_bad_inputs_raise_named_errors(car):

@@ -24,7 +24,9 @@ the data come from a renderer, pass ``fresh_source(n, seed) -> sequence of sampl
 teacher targets come from ``teacher.predict`` on their keypoints; ``dataset`` is used only to
 check the format. ``minic3dm.pools.synthetic_source`` builds such a source from a
 ``data_synth`` category. The next pool is rendered in a background thread while the current
-one trains (``pools.FreshPools``); on a 2-core CPU that hides most of its cost.
+one trains (``pools.FreshPools``); on a 2-core CPU that hides most of its cost. Runs that
+train on the same pools (ablations: same seed, source and teacher) can share them through
+a ``pools.PoolCache``.
 
 History. ``model.history`` is a list with one dict per step: the weighted value of each term
 (keys of ``losses.TERMS``) and ``"total"``. It is saved in checkpoints, not by ``model.save``.
@@ -59,7 +61,7 @@ from minic3dm.checkpoint import (CheckpointError, check_checkpoint_path, check_r
 from minic3dm.features import FilterBankFeatures, PhotometricFeatures
 from minic3dm.losses import LossWeights, total_loss
 from minic3dm.model import C3DM, C3DMConfig, CameraSpec
-from minic3dm.pools import FreshPools, TrainingPool
+from minic3dm.pools import FreshPools, PoolCache, TrainingPool
 from minic3dm.sampling import allowed_pairs, check_samples, collate
 from minic3dm.train.terms import loss_terms
 from minic3dm.validation import check_device, is_int, is_real
@@ -195,7 +197,8 @@ def _data_facts(dataset: Sequence[dict], D: int, fresh: bool) -> dict:
 
 
 def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
-               fresh_source: Callable[[int, int], Sequence[dict]] | None = None, parallel=None) -> C3DM:
+               fresh_source: Callable[[int, int], Sequence[dict]] | None = None, parallel=None,
+               pool_cache: PoolCache | None = None) -> C3DM:
     """Trains C3DM on ``dataset`` under ``teacher`` (see the module docstring).
 
     Args:
@@ -206,6 +209,9 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
         fresh_source: optional ``(n, seed) -> samples`` renderer (``pools.synthetic_source``).
         parallel: None (one process) or the ``minic3dm.distributed.Parallel`` of this rank;
             ``config.batch_size`` is then the batch of all ranks together.
+        pool_cache: optional ``pools.PoolCache(fresh_source, teacher)`` shared with other runs
+            on the same fresh pools (same seed and ``fresh_pool``): each pool is rendered and
+            lifted once, and the numbers are those without it.
 
     Returns:
         The trained C3DM (on ``config.device``, in train mode) with ``model.history``.
@@ -224,6 +230,8 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
     fresh = config.fresh_pool > 0
     if fresh and fresh_source is None:
         raise ValueError("config.fresh_pool > 0 needs a fresh_source (e.g. synthetic_source(category))")
+    if pool_cache is not None and not fresh:
+        raise ValueError("pool_cache keeps fresh pools: it needs config.fresh_pool > 0 and a fresh_source")
     if not fresh:
         alpha_star, R_star = torch.as_tensor(teacher.alpha).float(), torch.as_tensor(teacher.R).float()
         if tuple(alpha_star.shape) != (len(dataset), D) or tuple(R_star.shape) != (len(dataset), 3, 3):
@@ -265,7 +273,8 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
                         bins=config.azimuth_bins)
     pool, pools = None, None
     if fresh:
-        pools = FreshPools(fresh_source, config.fresh_pool, config.seed, teacher, camera, **pool_options)
+        pools = FreshPools(fresh_source, config.fresh_pool, config.seed, teacher, camera, cache=pool_cache,
+                           **pool_options)
     else:
         pool = TrainingPool(dataset, alpha_star, R_star, seed=config.seed + 2, **pool_options)
         if config.weights.w_percep and len(set(pool.ids.tolist())) < 2:
