@@ -19,7 +19,9 @@ Setting (per category, per seed):
    changes something for the category.
 
 Run: ``python benchmarks/bench_c3dm.py --category car --seeds 0 1 2 [--ablations]`` (``--help``
-for the rest). One job per seed (teacher, then its runs); ``--workers`` jobs run side by side, each
+for the rest). One job per seed (teacher, then its runs, which share the seed's fresh pools
+through a ``PoolCache``: rendered and lifted once, in memory while the seed's runs last, about
+55 MB per 200-image pool at 64 x 64); ``--workers`` jobs run side by side, each
 with ``--threads`` torch threads, and give the same numbers as one after another. Prints two
 markdown tables (every run; C3DM against the baselines, mean ± sd over the seeds);
 ``--results benchmarks/RESULTS.md`` also writes them into the section "C3DM: <category>" and every
@@ -43,6 +45,7 @@ from data_synth import get_category  # noqa: E402
 from minic3dm import recipes  # noqa: E402
 from minic3dm.evaluate import protocol  # noqa: E402
 from minic3dm.io import write_text  # noqa: E402
+from minic3dm.pools import PoolCache  # noqa: E402
 from minic3dm.train import train_c3dm  # noqa: E402
 from results_page import command, commit, provenance, write_section  # noqa: E402  (same folder)
 from workers import pool_map  # noqa: E402
@@ -78,12 +81,14 @@ def applies(variant: str, recipe: recipes.Recipe) -> bool:
 
 
 def run(recipe: recipes.Recipe, train, held: protocol.HeldOut, seed: int, minutes: float | None,
-        progress: bool) -> tuple[dict, list[dict]]:
-    """One training run and its evaluation: (run summary, the protocol's rows)."""
+        progress: bool, cache: PoolCache | None = None) -> tuple[dict, list[dict]]:
+    """One training run and its evaluation: (run summary, the protocol's rows); ``cache``: the
+    seed's ``PoolCache`` (its source renders the fresh pools) or None."""
     config = recipe.train_config(train[0], held.teacher, seed=seed, progress=progress,
                                  max_steps=None if minutes else recipe.steps, max_minutes=minutes)
     start = time.monotonic()
-    model = train_c3dm(train, held.teacher, config, fresh_source=recipe.fresh_source())
+    source = recipe.fresh_source() if cache is None else cache.source
+    model = train_c3dm(train, held.teacher, config, fresh_source=source, pool_cache=cache)
     summary = {"seed": seed, "steps": len(model.history), "minutes": (time.monotonic() - start) / 60}
     rows, _ = protocol.evaluate(model, held)
     return summary, rows
@@ -111,9 +116,12 @@ def run_seed(job: Job) -> list[tuple[str, dict, list[dict]]]:
     teacher = job.recipe.fit_teacher(train, job.seed)
     print(f"[{job.category} seed {job.seed}] teacher fitted in {(time.monotonic() - start) / 60:.1f} min", flush=True)
     held = protocol.HeldOut(train, test, teacher, category)
+    source = job.recipe.fresh_source()  # the variants change losses or features, not the fresh pools
+    cache = PoolCache(source, teacher) if source is not None and len(job.variants) > 1 else None
     runs = []
     for variant in job.variants:
-        summary, rows = run(variant_recipe(job.recipe, variant), train, held, job.seed, job.minutes, job.progress)
+        summary, rows = run(variant_recipe(job.recipe, variant), train, held, job.seed, job.minutes, job.progress,
+                            cache)
         runs.append((variant, summary, rows))
         print(f"[{job.category} seed {job.seed}] {variant}: {summary['steps']} steps, "
               f"d_depth {rows[0].get('d_depth', float('nan')):.3f}", flush=True)

@@ -1,6 +1,6 @@
 """The paper's Tables 1-2 and Figures 4-5 on synthetic data, at fixed step budgets, in one command.
 
-    python benchmarks/reproduce_tables.py             # car and face, 3 seeds, 500 steps per run (75-100 min, 2 cores)
+    python benchmarks/reproduce_tables.py             # car and face, 3 seeds, 500 steps per run (about 55 min, 2 cores)
     python benchmarks/reproduce_tables.py --quick     # the same code path: 2 seeds, tiny sets and runs (< 10 min)
     python benchmarks/reproduce_tables.py --results   # also write its section of benchmarks/RESULTS.md
 

@@ -117,16 +117,23 @@ def test_projection_losses_gradcheck_through_translation(fn):
     assert torch.autograd.gradcheck(lambda X, R: fn(X, R, FULL.expand(2, -1, -1, -1), K, 0.5).t, (X, R))
 
 
+def posed_points(camera_model: str, seed: int, mask: torch.Tensor):
+    """(the camera's projection loss, X (2, 3, 2, 2) about depth 2, R (2, 3, 3), K, masks, and the
+    t that ``C3DM.forward`` solves for them)."""
+    fn = ray_projection_loss if camera_model == "perspective" else reprojection_loss
+    g = torch.Generator().manual_seed(seed)
+    X = torch.randn(2, 3, 2, 2, generator=g) * 0.3 + torch.tensor([0, 0, 2.0])[:, None, None]
+    R = so3_exp(torch.randn(2, 3, generator=g))
+    K, masks = K4.expand(2, 3, 3), mask.expand(2, -1, -1, -1)
+    forward_t = solve_translation(X, R, resize_mask(masks, (2, 2)), K, camera_model, (4, 4), 5.0)
+    return fn, X, R, K, masks, forward_t
+
+
 @pytest.mark.parametrize("camera_model", ["orthographic", "perspective"])
 def test_projection_losses_solve_the_translation_of_the_forward_pass(camera_model):
     """Eq. (5) / (16) solve t by the closed form ``C3DM.forward`` uses (``solve_translation``):
     the same t (the orthographic t_z, ortho_distance there and 0 here, is read by no projection)."""
-    fn = ray_projection_loss if camera_model == "perspective" else reprojection_loss
-    g = torch.Generator().manual_seed(1)
-    X = torch.randn(2, 3, 2, 2, generator=g) * 0.3 + torch.tensor([0, 0, 2.0])[:, None, None]
-    R = so3_exp(torch.randn(2, 3, generator=g))
-    K, masks = K4.expand(2, 3, 3), TOP.expand(2, -1, -1, -1)
-    forward_t = solve_translation(X, R, resize_mask(masks, (2, 2)), K, camera_model, (4, 4), 5.0)
+    fn, X, R, K, masks, forward_t = posed_points(camera_model, 1, TOP)
     t = fn(X, R, masks, K, 0.5).t
     n = 3 if camera_model == "perspective" else 2
     assert torch.equal(t[:, :n], forward_t[:, :n])
@@ -136,12 +143,7 @@ def test_projection_losses_solve_the_translation_of_the_forward_pass(camera_mode
 def test_projection_losses_read_a_given_translation(camera_model):
     """Training hands the forward pass's t to the losses (``t=out.t``): at that t the loss is the
     one they solve for themselves; at another t it is higher (t is read, not solved again)."""
-    fn = ray_projection_loss if camera_model == "perspective" else reprojection_loss
-    g = torch.Generator().manual_seed(2)
-    X = torch.randn(2, 3, 2, 2, generator=g) * 0.3 + torch.tensor([0, 0, 2.0])[:, None, None]
-    R = so3_exp(torch.randn(2, 3, generator=g))
-    K, masks = K4.expand(2, 3, 3), FULL.expand(2, -1, -1, -1)
-    forward_t = solve_translation(X, R, resize_mask(masks, (2, 2)), K, camera_model, (4, 4), 5.0)
+    fn, X, R, K, masks, forward_t = posed_points(camera_model, 2, FULL)
     solved, given = fn(X, R, masks, K, 0.5), fn(X, R, masks, K, 0.5, t=forward_t)
     assert given.loss.item() == pytest.approx(solved.loss.item(), rel=1e-6)
     assert torch.equal(given.t, forward_t)
