@@ -19,9 +19,9 @@ Setting (per category, per seed):
    changes something for the category.
 
 Run: ``python benchmarks/bench_c3dm.py --category car --seeds 0 1 2 [--ablations]`` (``--help``
-for the rest). One job per seed (teacher, then its runs, which share the seed's fresh pools
-through a ``PoolCache``: rendered and lifted once, in memory while the seed's runs last, about
-55 MB per 200-image pool at 64 x 64); ``--workers`` jobs run side by side, each
+for the rest). One job per seed (teacher, then its runs, which at a step budget share the
+seed's fresh pools through a ``PoolCache``: rendered and lifted once, in memory while the
+seed's runs last, about 30 MB per 200-image pool at 64 x 64); ``--workers`` jobs run side by side, each
 with ``--threads`` torch threads, and give the same numbers as one after another. Prints two
 markdown tables (every run; C3DM against the baselines, mean ± sd over the seeds);
 ``--results benchmarks/RESULTS.md`` also writes them into the section "C3DM: <category>" and every
@@ -116,8 +116,11 @@ def run_seed(job: Job) -> list[tuple[str, dict, list[dict]]]:
     teacher = job.recipe.fit_teacher(train, job.seed)
     print(f"[{job.category} seed {job.seed}] teacher fitted in {(time.monotonic() - start) / 60:.1f} min", flush=True)
     held = protocol.HeldOut(train, test, teacher, category)
-    source = job.recipe.fresh_source()  # the variants change losses or features, not the fresh pools
-    cache = PoolCache(source, teacher) if source is not None and len(job.variants) > 1 else None
+    # The variants change losses or features, not the fresh pools: render and lift them once. Not
+    # under a wall-clock budget, where the first run would pay for the pools and the others not.
+    source = job.recipe.fresh_source()
+    shared = source is not None and len(job.variants) > 1 and job.minutes is None
+    cache = PoolCache(source, teacher) if shared else None
     runs = []
     for variant in job.variants:
         summary, rows = run(variant_recipe(job.recipe, variant), train, held, job.seed, job.minutes, job.progress,

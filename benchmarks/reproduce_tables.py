@@ -117,13 +117,13 @@ def variants(name: str) -> list[str]:
     return [v for v in VARIANTS if v != "no mask" or uses_mask]
 
 
-def train(recipe: recipes.Recipe, teacher, data, seed: int, source=None,
-          cache: PoolCache | None = None) -> tuple[object, dict]:
-    """One run of the recipe under ``teacher``: (model, {"steps", "minutes"}); ``source`` and
-    ``cache``: the fresh samples' renderer and a ``PoolCache`` shared with other runs, if any."""
+def train(recipe: recipes.Recipe, teacher, data, seed: int, cache: PoolCache | None = None) -> tuple[object, dict]:
+    """One run of the recipe under ``teacher``: (model, {"steps", "minutes"}); ``cache``: a
+    ``PoolCache`` shared with other runs (its source renders the fresh pools), or None."""
     config = recipe.train_config(data[0], teacher, seed=seed, progress=False)
     start = time.monotonic()
-    model = train_c3dm(data, teacher, config, fresh_source=source or recipe.fresh_source(), pool_cache=cache)
+    source = recipe.fresh_source() if cache is None else cache.source
+    model = train_c3dm(data, teacher, config, fresh_source=source, pool_cache=cache)
     return model, {"steps": len(model.history), "minutes": (time.monotonic() - start) / 60}
 
 
@@ -133,7 +133,7 @@ def jobs(s: Settings) -> list[tuple]:
     tables = [(name, seed, None, s) for name in sorted(s.categories, key=lambda n: -len(variants(n)))
               for seed in s.seeds]
     return tables + [(s.fig4_category, seed, D, s) for seed in s.fig4_seeds for D in s.fig4_D
-                     if s.fig4_category in s.categories]
+                     if s.fig4_category in s.categories and seed in s.seeds]
 
 
 def run_job(job: tuple) -> dict:
@@ -151,39 +151,41 @@ def run_job(job: tuple) -> dict:
            "table1": {}, "runs": []}
     held = P.HeldOut(data, test, teacher, category, s.protocol)
 
-    def scored(run_recipe, run_teacher, row_name, source=None, cache=None):
-        model, run = train(run_recipe, run_teacher, data, seed, source, cache)
+    def scored(run_recipe, run_teacher, row_name, cache=None):
+        model, run = train(run_recipe, run_teacher, data, seed, cache)
         outputs = P.model_outputs(model, held)
         out["runs"].append(run)
         print(f"[{name} seed {seed}] {row_name}: {run['steps']} steps in {run['minutes']:.1f} min", flush=True)
         return {**P.score_model(model, held, row_name, outputs), **run}, outputs
 
     if D is not None:
-        out["fig4"], _ = scored(recipe, teacher, f"C3DM, D = {D}")
+        out["row"], _ = scored(recipe, teacher, f"C3DM, D = {D}")
         return out
     source = recipe.fresh_source()  # the variants train on the same fresh pools: rendered and lifted once
     cache = PoolCache(source, teacher) if source is not None else None
     for variant in variants(name):
-        out["table1"][variant], outputs = scored(recipe.with_weights(**VARIANTS[variant]), teacher, variant,
-                                                 source, cache)
+        out["table1"][variant], outputs = scored(recipe.with_weights(**VARIANTS[variant]), teacher, variant, cache)
         if variant == "full":
             full_outputs = outputs
-    del cache
+    del cache  # frees the pools: the rigid run's teacher lifts its own
     rigid, _ = scored(recipe, rigid_teacher(teacher), P.RIGID)
     out["table2"] = [{**out["table1"]["full"], "method": P.C3DM}, rigid] + P.score_baselines(held, full_outputs)
     return out
 
 
 def with_fig4(done: list[dict], s: Settings) -> list[dict]:
-    """The tables jobs, each with its Fig. 4 points {D: row} (0: the rigid run, the recipe's D:
-    the full run, the other D: their own jobs; empty where the seed is not one of Fig. 4's)."""
-    results = [r for r in done if r["D"] is None]
+    """The tables jobs of ``done`` in the order of ``s.categories`` and ``s.seeds``, each given
+    (in place) its Fig. 4 points ``"fig4"``: {D: row} with 0 the rigid run, the recipe's D the
+    full run and the other D their own jobs; {} where the job is not one of Fig. 4's."""
+    results = sorted((r for r in done if r["D"] is None),
+                     key=lambda r: (s.categories.index(r["category"]), s.seeds.index(r["seed"])))
     for r in results:
-        others = {o["D"]: o["fig4"] for o in done
-                  if o["D"] is not None and (o["category"], o["seed"]) == (r["category"], r["seed"])}
-        rows = {row["method"]: row for row in r["table2"]}
-        r["fig4"] = {0: rows[P.RIGID], job_recipe(r["category"], s).n_basis: r["table1"]["full"], **others} \
-            if others else {}
+        r["fig4"] = {}
+        if r["category"] == s.fig4_category and r["seed"] in s.fig4_seeds:
+            rigid = next(row for row in r["table2"] if row["method"] == P.RIGID)
+            r["fig4"] = {0: rigid, job_recipe(r["category"], s).n_basis: r["table1"]["full"]}
+            r["fig4"].update({o["D"]: o["row"] for o in done if o["D"] is not None
+                              and (o["category"], o["seed"]) == (r["category"], r["seed"])})
     return results
 
 

@@ -82,9 +82,10 @@ def fresh_pool(source: Callable[[int, int], Sequence[dict]], n: int, seed: int, 
 
 
 def lifted_samples(source: Callable[[int, int], Sequence[dict]], n: int, seed: int, teacher,
-                   camera: str) -> tuple[list[dict], torch.Tensor, torch.Tensor]:
+                   camera: str) -> tuple[Sequence[dict], torch.Tensor, torch.Tensor]:
     """The samples of ``source(n, seed)`` the teacher can lift, with their targets: (samples,
-    alpha* (N', D), R* (N', 3, 3)), N' <= n; arguments as ``fresh_pool``."""
+    alpha* (N', D), R* (N', 3, 3)), N' <= n; arguments as ``fresh_pool``. The samples are the
+    source's own sequence when every one is lifted (a ``SyntheticDataset`` stays compact)."""
     samples = source(n, seed)
     check_samples(samples, "fresh_source(...)")
     if samples[0]["camera"] != camera:
@@ -95,7 +96,7 @@ def lifted_samples(source: Callable[[int, int], Sequence[dict]], n: int, seed: i
     if not bool(keep.all()):  # frames with too few visible keypoints have no targets (teacher.lift)
         samples = [samples[int(i)] for i in keep.nonzero()[:, 0]]
         alpha_star, R_star = alpha_star[keep], R_star[keep]
-    return list(samples), alpha_star, R_star
+    return samples, alpha_star, R_star
 
 
 class PoolCache:
@@ -106,11 +107,12 @@ class PoolCache:
     fresh pools. Handing each of them the same cache (``train_c3dm(..., pool_cache=cache)``)
     renders and lifts each pool once; a later run gets the same samples and targets and a new
     sampler with the same seed, so its numbers are the ones it would have without the cache.
-    The pools stay in memory while the cache lives (one pool: n samples).
+    Every pool asked for stays in memory while the cache lives: a run of S steps asks for
+    S / fresh_every of them (a 200-sample car pool at 64 x 64 is about 30 MB).
 
     Args:
-        source: the renderer (``synthetic_source``) and teacher: the fitted teacher that the
-            runs share; ``check`` refuses any other.
+        source: the renderer (``synthetic_source``) the runs share.
+        teacher: the fitted teacher the runs share; ``check`` refuses any other source or teacher.
     """
 
     def __init__(self, source: Callable[[int, int], Sequence[dict]], teacher):
@@ -124,7 +126,7 @@ class PoolCache:
             raise ValueError("pool_cache holds the pools of another fresh_source or teacher: make one "
                              "PoolCache(fresh_source, teacher) per pair and pass that same source and teacher")
 
-    def lifted(self, n: int, seed: int, camera: str) -> tuple[list[dict], torch.Tensor, torch.Tensor]:
+    def lifted(self, n: int, seed: int, camera: str) -> tuple[Sequence[dict], torch.Tensor, torch.Tensor]:
         """``lifted_samples(source, n, seed, teacher, camera)``, computed on the first call only."""
         key = (n, seed, camera)
         with self._lock:

@@ -118,8 +118,9 @@ def test_projection_losses_gradcheck_through_translation(fn):
 
 
 def posed_points(camera_model: str, seed: int, mask: torch.Tensor):
-    """(the camera's projection loss, X (2, 3, 2, 2) about depth 2, R (2, 3, 3), K, masks, and the
-    t that ``C3DM.forward`` solves for them)."""
+    """(fn, X, R, K, masks, t) for two images: ``fn`` the camera's projection loss (Eq. 5 or 16),
+    X (2, 3, 2, 2) points about depth 2, R (2, 3, 3), K (2, 3, 3), masks (2, 1, 4, 4) ``mask``
+    repeated, and t (2, 3) the translation ``C3DM.forward`` solves for them."""
     fn = ray_projection_loss if camera_model == "perspective" else reprojection_loss
     g = torch.Generator().manual_seed(seed)
     X = torch.randn(2, 3, 2, 2, generator=g) * 0.3 + torch.tensor([0, 0, 2.0])[:, None, None]
