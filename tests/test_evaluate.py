@@ -10,7 +10,6 @@ from minic3dm.evaluate import (ICPSettings, align_for_pcl, canonical_map_error, 
                                dense_correspondence_accuracy, fit_kappa_alignment, fscore, fscore_curve,
                                normalise_gt_points, pck, sample_mesh_points)
 from minic3dm.evaluate.alignment import _icp, _rigid_procrustes, cube_rotations
-from minic3dm.evaluate.pointclouds import query_workers
 from minic3dm.geometry import procrustes
 
 
@@ -196,22 +195,6 @@ def test_d_pcl_on_resampled_surfaces_reaches_the_true_alignment():
     # Units: the ground truth's. Scaling it scales d_pcl; scaling the prediction does not.
     assert d_pcl(pred, 2.0 * gt) == pytest.approx(2.0 * value, rel=1e-3)
     assert d_pcl(7.0 * pred, gt) == pytest.approx(value, rel=1e-3)
-
-
-def test_d_pcl_is_the_same_on_one_thread_and_on_two():
-    """The KD-tree queries use torch's thread count (``query_workers``); the number does not."""
-    V = chiral_cloud(300, seed=11)
-    pred, gt = 0.5 * V[:250] @ rotation(80, [0, 1, 1]).T, V[50:]
-    before = torch.get_num_threads()
-    try:
-        values = []
-        for threads in (1, 2):
-            torch.set_num_threads(threads)
-            assert query_workers() == threads
-            values.append((d_pcl(pred, gt), align_for_pcl(pred, gt)))
-    finally:
-        torch.set_num_threads(before)
-    assert values[0][0] == values[1][0] and np.array_equal(values[0][1], values[1][1])
 
 
 # ----------------------------------------------------------------------------- d_depth

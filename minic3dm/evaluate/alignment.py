@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 
 from ..geometry import random_rotations
 from ._inputs import as_count, as_points, as_positive
-from .pointclouds import nearest_distances, query_workers
+from .pointclouds import nearest_distances
 
 N_CUBE = 24
 
@@ -116,15 +116,15 @@ def _icp(P_query: np.ndarray, G_query: np.ndarray, P: np.ndarray, G: np.ndarray,
         the aligned prediction) and its symmetric Chamfer distance between the query sets.
     """
     B, n, m = len(R), len(P_query), len(G_query)
-    tree_P, tree_G, workers = cKDTree(P), cKDTree(G), query_workers()
+    tree_P, tree_G = cKDTree(P), cKDTree(G)
     t = np.zeros((B, 3))
     best_score, best_R, best_t = np.full(B, np.inf), R.copy(), t.copy()
     weights = np.concatenate([np.full(n, 0.5 / n), np.full(m, 0.5 / m)])  # each direction weighs 1/2
     for step in range(max_iter + 1):
         moved = P_query @ R.transpose(0, 2, 1) + t[:, None]  # (B, n, 3)
-        d_G, i_G = tree_G.query(moved.reshape(-1, 3), workers=workers)
+        d_G, i_G = tree_G.query(moved.reshape(-1, 3))
         # Matching R^T (G - t) against P gives the same pairs as G against R P + t.
-        d_P, i_P = tree_P.query(((G_query[None] - t[:, None]) @ R).reshape(-1, 3), workers=workers)
+        d_P, i_P = tree_P.query(((G_query[None] - t[:, None]) @ R).reshape(-1, 3))
         score = 0.5 * (d_G.reshape(B, n).mean(1) + d_P.reshape(B, m).mean(1))
         gain = best_score - score
         better = score < best_score

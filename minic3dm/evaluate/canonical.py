@@ -24,7 +24,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ._inputs import as_float, as_mask, as_positive
-from .pointclouds import query_workers
 
 
 def _maps(kappa, name: str, single: bool = False) -> np.ndarray:
@@ -173,9 +172,8 @@ def dense_correspondence_accuracy(kappa_a, kappa_gt_a, mask_a, kappa_b, kappa_gt
         visible_angle = 2.0 * _neighbour_spacing_deg(gt_b, m_b[0])
     visible_angle = as_positive(visible_angle, "visible_angle")
 
-    # On the unit sphere the nearest chord is the nearest angle.
-    _, predicted = cKDTree(pred_b).query(pred_a, workers=query_workers())
-    chord, truth = cKDTree(gt_b).query(gt_a, workers=query_workers())
+    _, predicted = cKDTree(pred_b).query(pred_a)  # on the unit sphere, nearest chord = nearest angle
+    chord, truth = cKDTree(gt_b).query(gt_a)
     counted = np.degrees(2 * np.arcsin(np.clip(chord / 2, 0.0, 1.0))) <= visible_angle
     if not counted.any():
         raise ValueError(f"no pixel of mask_a has a ground-truth match in mask_b within visible_angle="

@@ -20,22 +20,14 @@ it, because per-axis scaling does not commute with rotation (``baselines``' docs
 from __future__ import annotations
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
 
 from ._inputs import as_count, as_float, as_numpy, as_points, as_positive
 
 
-def query_workers() -> int:
-    """Threads of a KD-tree query: torch's (``torch.get_num_threads()``), so that a benchmark
-    job set to one thread stays on one core and the demo's evaluation uses them all. The
-    neighbours found do not depend on it."""
-    return torch.get_num_threads()
-
-
 def nearest_distances(X: np.ndarray, C: np.ndarray) -> np.ndarray:
     """(|C|,) distance from each point of ``C`` to its nearest neighbour in ``X`` (float64)."""
-    distances, _ = cKDTree(X).query(C, k=1, workers=query_workers())
+    distances, _ = cKDTree(X).query(C, k=1)
     return distances
 
 
