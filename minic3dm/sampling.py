@@ -244,12 +244,15 @@ def check_samples(samples: Sequence[dict], name: str = "dataset") -> None:
             check_camera_intrinsics(K, f"{name}[{n}]['intrinsics']")
 
 
-def collate(samples: Sequence[dict], indices: torch.Tensor, device: torch.device) -> dict:
-    """The batch of ``samples[indices]``: the tensors the loop needs, stacked, on ``device``."""
+def collate(samples: Sequence[dict], indices: torch.Tensor, device: torch.device,
+            dtype: torch.dtype = torch.float32) -> dict:
+    """The batch of ``samples[indices]``: the tensors the loop needs, stacked, on ``device``,
+    the images, keypoints and intrinsics in ``dtype`` (the masks and visibilities stay bool)."""
     rows = [samples[int(i)] for i in indices]
     batch = {k: torch.stack([r[k] for r in rows]).to(device)
              for k in ("image", "mask", "keypoints", "keypoint_visibility", "intrinsics")}
-    batch["intrinsics"] = batch["intrinsics"].float()
+    for k in ("image", "keypoints", "intrinsics"):
+        batch[k] = batch[k].to(dtype)
     batch["camera"] = rows[0]["camera"]
     return batch
 

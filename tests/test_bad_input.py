@@ -301,6 +301,7 @@ def test_data_synth_and_minic3dm_agree_on_devices(device):
     ("max_steps", True), ("max_steps", 2.0), ("seed", "0"), ("seed", True), ("seed", -1), ("batch_size", True),
     ("lr", True), ("lr", math.inf), ("max_minutes", math.inf), ("max_minutes", math.nan), ("progress", "yes"),
     ("inverse_propensity", 1), ("weights", {"w_pr": 1.0}), ("model", {"D": 3}), ("fresh_pool", False),
+    ("dtype", "float16"), ("dtype", torch.float64),
 ])
 def test_train_config_refuses_bools_strings_and_infinities(field, value):
     with pytest.raises(ValueError, match=rf"^{field} must be"):

@@ -5,12 +5,16 @@ from its checkpoint.
 Tolerance. A batch of B = 4 on one process against B / 2 on each of two: the loss terms that are
 means over the images of a batch (all of Eq. 19 but the min-k perceptual loss and a partial
 L_tex, which see only a process's images and are set aside here: ``w_percep = 0``,
-``tex_images = None``) then have the same gradient up to float32 rounding. Over 20 Adam steps we
-require every logged term to agree to a relative 1e-5 and every weight to 5e-4 (measured: 3.5e-6
-and 1.0e-4; the largest weight differences sit in directions of near-zero gradient, where Adam
-scales rounding up to steps of the learning rate's size), and the two checkpoints' depth maps to
-1e-3 of their range. The weight tolerance fails a run without the gradient average (rank 0
-learning from its half of each batch only: measured 4.6e-3), which the test checks too.
+``tex_images = None``) then have the same gradient up to rounding. The comparison trains in
+float64 (``TrainConfig.dtype``): in float32 the rounding of gloo's all-reduce against one
+process's batch sum, amplified by Adam in the directions of near-zero gradient, moved the weights
+by 2e-4 and the terms by 1.2e-5 relative over 20 steps, and a one-process run on 1 thread against
+2 threads differed by as much, so a float32 tolerance is a property of one CPU. In float64 we
+require every logged term to agree to a relative 1e-9 and every weight to 1e-9 (measured on
+1 and 2 threads for the one-process run: 2.7e-15 and 1.3e-14); a run without the gradient average
+(rank 0 learning from its half of each batch only) moves the weights by 4.6e-3, six orders of
+magnitude above that tolerance, which the test checks too. The two checkpoints' depth maps (float64
+models) must agree to 1e-9 of their range.
 """
 import dataclasses
 import os
@@ -38,7 +42,7 @@ from minic3dm.train import TrainConfig, default_model_config, train_c3dm
 
 pytestmark = pytest.mark.slow  # every test trains, two of them in several processes
 STEPS, BATCH, STOP_AT = 20, 4, 7
-TERMS_RTOL, WEIGHTS_ATOL = 1e-5, 5e-4  # the module docstring's tolerances
+TERMS_RTOL, WEIGHTS_ATOL = 1e-9, 1e-9  # float64; the module docstring's tolerances
 ENV = {**os.environ, "OMP_NUM_THREADS": "1",
        "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
 
@@ -55,12 +59,12 @@ def tiny_car():
 
 
 def config(data, path: Path) -> TrainConfig:
-    """The car recipe with the terms that see only a process's images set aside (module docstring)."""
+    """The car recipe with the terms that see only a process's images set aside, in float64 (module docstring)."""
     weights = dataclasses.replace(recipes.get("car").weights, w_percep=0.0, tex_images=None, w_mask=1.0,
                                   mask_samples=200)
     return TrainConfig(batch_size=BATCH, max_steps=STEPS, seed=0, weights=weights, features="photometric",
                        model=default_model_config(data[0], 5, phi_context=True), progress=False,
-                       checkpoint_path=str(path), checkpoint_every=5)
+                       checkpoint_path=str(path), checkpoint_every=5, dtype="float64")
 
 
 class Recording(Parallel):
@@ -151,7 +155,7 @@ def test_two_gloo_processes_reproduce_one_stop_together_and_resume(tmp_path):
     # the tolerances tell a missing gradient average apart
     half = train_c3dm(data, teacher, config(data, tmp_path / "half.pt"), parallel=HalfOnly())
     assert max((value - half.state_dict()[name]).abs().max() for name, value in single.state_dict().items()) \
-        > 2 * WEIGHTS_ATOL
+        > 1e6 * WEIGHTS_ATOL
     assert rank1["writes"] == [] and rank0["writes"].count("ddp.pt") == STEPS // 5 + 1  # rank 0 alone writes
 
     # a stop asked for by rank 1 ends both ranks after the same step; the resumed run is the straight one
@@ -163,12 +167,12 @@ def test_two_gloo_processes_reproduce_one_stop_together_and_resume(tmp_path):
         assert torch.equal(value, rank0["resumed_weights"][name]), name
 
     # both checkpoints load into the same model, which reconstructs the same depth
-    models = [C3DM.from_blob(load_checkpoint(tmp_path / f)["model"]) for f in ("single.pt", "ddp.pt")]
+    models = [C3DM.from_blob(load_checkpoint(tmp_path / f)["model"]).double() for f in ("single.pt", "ddp.pt")]
     assert models[0].config == models[1].config
     assert models[0].state_dict().keys() == models[1].state_dict().keys()
-    images, masks = torch.from_numpy(data.arrays["image"][:4]), torch.from_numpy(data.arrays["mask"][:4])
+    images, masks = torch.from_numpy(data.arrays["image"][:4]).double(), torch.from_numpy(data.arrays["mask"][:4])
     depths = [m.reconstruct(images, masks).depth for m in models]
-    assert (depths[0] - depths[1]).abs().max() < 1e-3 * (depths[0].max() - depths[0].min())
+    assert (depths[0] - depths[1]).abs().max() < 1e-9 * (depths[0].max() - depths[0].min())
 
 
 def children(pid: int) -> list[int]:

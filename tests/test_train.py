@@ -171,6 +171,19 @@ def test_sgd_is_app_a_optimiser_with_momentum(car, tmp_path):
     assert runs["sgd"].history[1:] != runs["adam"].history[1:]  # the first step's loss precedes any update
 
 
+def test_float64_training_is_float32_training_to_float32_rounding(car):
+    """``dtype="float64"`` trains the same model in double precision: weights and batches in
+    float64, the same losses; over 3 steps the terms agree with the float32 run to float32
+    rounding (measured 3e-7 relative), not bit for bit."""
+    runs = {dtype: train_c3dm(car.data, car.teacher, tiny_config(car.data, 5, max_steps=3, dtype=dtype))
+            for dtype in ("float32", "float64")}
+    assert {p.dtype for p in runs["float64"].parameters()} == {torch.float64}
+    assert {p.dtype for p in runs["float32"].parameters()} == {torch.float32}
+    for one, two in zip(runs["float32"].history, runs["float64"].history):
+        assert max(abs(one[k] - two[k]) / abs(two[k]) for k in one if two[k]) < 1e-4
+    assert runs["float32"].history != runs["float64"].history
+
+
 def sphere_with_a_c3dpo_teacher():
     """(category, 16 orthographic sphere images, a C3DPO teacher of D = 1 fitted in 20 steps)."""
     category = get_category("sphere")

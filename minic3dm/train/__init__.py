@@ -67,6 +67,9 @@ from minic3dm.train.terms import loss_terms
 from minic3dm.validation import check_device, is_int, is_real
 
 
+DTYPES = {"float32": torch.float32, "float64": torch.float64}  # TrainConfig.dtype -> torch dtype
+
+
 @dataclass
 class TrainConfig:
     """Training settings (App. A and F values where the paper gives them).
@@ -110,6 +113,10 @@ class TrainConfig:
         model: the network sizes; None takes D from the teacher and the image size and
             camera from the data, with the other ``C3DMConfig`` defaults (``default_model_config``).
         progress: show a tqdm progress bar.
+        dtype: ``"float32"`` (the default) or ``"float64"``: the precision of the weights, the
+            batch and the teacher targets. Double precision costs about twice the time; it is
+            there for checks whose tolerance must sit far below float32 rounding (the
+            two-process test of ``tests/test_distributed.py``) and for numerical debugging.
     """
 
     batch_size: int = 10
@@ -131,6 +138,7 @@ class TrainConfig:
     resume_may_change: tuple[str, ...] = ()
     model: C3DMConfig | None = None
     progress: bool = True
+    dtype: str = "float32"
 
     def __post_init__(self):
         if self.max_steps is None and self.max_minutes is None:
@@ -145,6 +153,8 @@ class TrainConfig:
             raise ValueError(f"optimiser must be 'adam' or 'sgd', got {self.optimiser!r}")
         if self.lr_schedule not in ("cosine", "constant"):
             raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {tuple(DTYPES)}, got {self.dtype!r}")
         if self.features not in ("filterbank", "photometric"):
             raise ValueError(f"features must be 'filterbank' or 'photometric', got {self.features!r}")
         for name in ("batch_size", "fresh_every", "checkpoint_every", "azimuth_bins"):
@@ -219,8 +229,8 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
     check_samples(dataset)
     if config.checkpoint_path:
         check_checkpoint_path(config.checkpoint_path)
-    camera = dataset[0]["camera"]
-    basis = torch.as_tensor(teacher.basis).detach().float()
+    camera, dtype = dataset[0]["camera"], DTYPES[config.dtype]
+    basis = torch.as_tensor(teacher.basis).detach().to(dtype)
     if basis.dim() != 3 or basis.shape[2] != 3 or basis.shape[1] != dataset[0]["keypoints"].shape[0]:
         raise ValueError(f"teacher.basis must have shape (D+1, K, 3) with K = {dataset[0]['keypoints'].shape[0]} "
                          f"keypoints, got {tuple(basis.shape)}")
@@ -233,7 +243,7 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
     if pool_cache is not None and not fresh:
         raise ValueError("pool_cache keeps fresh pools: it needs config.fresh_pool > 0 and a fresh_source")
     if not fresh:
-        alpha_star, R_star = torch.as_tensor(teacher.alpha).float(), torch.as_tensor(teacher.R).float()
+        alpha_star, R_star = (torch.as_tensor(v).detach().to(dtype) for v in (teacher.alpha, teacher.R))
         if tuple(alpha_star.shape) != (len(dataset), D) or tuple(R_star.shape) != (len(dataset), 3, 3):
             raise ValueError(f"teacher.alpha and teacher.R must have shapes ({len(dataset)}, {D}) and "
                              f"({len(dataset)}, 3, 3) (one per sample), got {tuple(alpha_star.shape)} and "
@@ -259,12 +269,12 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
                          f"from ({'config.fresh_pool' if fresh else 'the dataset'}); lower TrainConfig.batch_size")
 
     device = check_device(config.device, "TrainConfig.device")
-    model = _build_model(config, dataset[0], D).to(device)
+    model = _build_model(config, dataset[0], D).to(device, dtype)
     identity = run_identity(config, model.config, _data_facts(dataset, D, fresh))
     params = model.parameters()
     optimiser = (torch.optim.Adam(params, lr=config.lr) if config.optimiser == "adam"
                  else torch.optim.SGD(params, lr=config.lr, momentum=0.9))
-    extractor = (FilterBankFeatures() if config.features == "filterbank" else PhotometricFeatures()).to(device)
+    extractor = (FilterBankFeatures() if config.features == "filterbank" else PhotometricFeatures()).to(device, dtype)
     sphere_generator = torch.Generator().manual_seed(config.seed + 1)
     basis_star = basis.permute(1, 2, 0).contiguous().to(device)  # (K, 3, D+1)
     step, refresh = 0, -1
@@ -336,9 +346,10 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
                 for group in optimiser.param_groups:
                     group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * progress()))
             idx = pool.sampler.sample() if parallel is None else parallel.shard(pool.sampler.sample())
-            batch = collate(pool.samples, idx, device)
+            batch = collate(pool.samples, idx, device, dtype)
             out = forward(batch["image"], batch["mask"], CameraSpec(camera, batch["intrinsics"]))
-            terms = loss_terms(model, out, batch, pool.alpha_star[idx].to(device), pool.R_star[idx].to(device),
+            terms = loss_terms(model, out, batch, pool.alpha_star[idx].to(device, dtype),
+                               pool.R_star[idx].to(device, dtype),
                                basis_star, config.weights, extractor, allowed_pairs(pool.ids[idx]).to(device),
                                sphere_generator)
             total, logged = total_loss(terms, config.weights, camera)

@@ -57,7 +57,7 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
     if w["emb_align"]:
         terms["emb_align"] = emb_align_loss(out.kappa, out.R, masks, check=False)
     if w["mask"]:
-        kappa_s = sample_sphere(weights.mask_samples, generator).to(images.device)
+        kappa_s = sample_sphere(weights.mask_samples, generator).to(images)
         terms["mask"] = mask_loss(model.B(kappa_s, check=False), out.alpha, out.R, out.t, masks, K, cam,
                                   weights.mask_radius, check=False)
     if w["tex"]:
