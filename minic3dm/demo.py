@@ -10,9 +10,10 @@ What it does (each step shows a progress bar):
    (``minic3dm.recipes``).
 3. C3DM. Trains ``minic3dm.train.train_c3dm`` with the category's recipe, the one the
    benchmarks measure (``benchmarks/RESULTS.md``): its loss weights, features, networks and, for
-   synthetic data, fresh samples rendered during training, for the recipe's step budget or
-   ``--minutes`` of wall-clock time, whichever ends first (``--steps`` sets the steps instead),
-   in batches of ``--batch-size`` images. Your own data: ``recipes.OWN_DATA``.
+   synthetic data, fresh samples rendered during training, for the recipe's demo budget
+   (``Recipe.demo_steps``: a fixed number of steps, so that the same seed gives the same table;
+   ``--steps`` sets another), stopped earlier only if ``--minutes`` of wall-clock time are
+   given and run out, in batches of ``--batch-size`` images. Your own data: ``recipes.OWN_DATA``.
 4. Evaluation on the held-out images with the protocol (where the data's ground truth allows):
    d_depth, d_pcl of the 360 deg shape, canonical-map error, and the colour error of the texture
    model. The table lists C3DM, then the baselines a user could build from the same images and
@@ -29,9 +30,10 @@ What it does (each step shows a progress bar):
    texture model has learned: when its colour error on the held-out images is below that of one
    mean colour per image (``results.md`` says which).
 
-Time: training takes ``--minutes`` (default 2.5) of wall clock; data, teacher (it fits twice
-for perspective cameras, ``C3DPOConfig.mirror_start``), evaluation and figures add about two
-minutes on 2 idle cores (``benchmarks/RESULTS.md``, "Demo"); more on a busy machine.
+Time: the car's ``demo_steps`` were chosen so that the whole demo takes about 5 minutes on 2 idle
+cores; the teacher (it fits twice for perspective cameras, ``C3DPOConfig.mirror_start``) is about
+half of that (``benchmarks/RESULTS.md``, "Demo"). A busy machine takes longer for the same steps;
+``--minutes`` caps the training time, at the price of a table that then depends on the machine.
 """
 from __future__ import annotations
 
@@ -96,11 +98,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m minic3dm.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--category", choices=CATEGORIES, default="car", help="synthetic category (default car; ignored with --data)")
     parser.add_argument("--data", type=Path, default=None, help="your own dataset folder (see minic3dm.userdata)")
-    parser.add_argument("--minutes", type=_positive(float), default=2.5,
-                        help="stop C3DM training after this many wall-clock minutes, or at the recipe's step budget "
-                             "if that comes first (default 2.5: the demo stays within 5)")
     parser.add_argument("--steps", type=_positive(int), default=None,
-                        help="train exactly this many steps instead (no time limit)")
+                        help="C3DM training steps (default: the recipe's demo_steps, which keep the demo near 5 "
+                             "minutes on 2 idle cores)")
+    parser.add_argument("--minutes", type=_positive(float), default=None,
+                        help="also stop training after this many wall-clock minutes (default: no time limit, so that "
+                             "the same seed gives the same table)")
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out/)")
     parser.add_argument("--device", default="cpu", help="torch device for C3DM (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the data, teacher and training (>= 0)")
@@ -278,8 +281,8 @@ def main(argv=None) -> dict:
     if batch_size < args.batch_size:
         drawn_from = "the fresh pool's size" if recipe.fresh_pool else "the number of training images"
         print(f"batch size {args.batch_size} capped at {batch_size}, {drawn_from}", flush=True)
-    config = recipe.train_config(train[0], teacher, max_steps=args.steps or recipe.steps,
-                                 max_minutes=None if args.steps else args.minutes, seed=args.seed,
+    config = recipe.train_config(train[0], teacher, max_steps=args.steps or recipe.demo_steps,
+                                 max_minutes=args.minutes, seed=args.seed,
                                  batch_size=batch_size, device=args.device, progress=True)
     model = train_c3dm(train, teacher, config, fresh_source=recipe.fresh_source(args.image_size))
     rows, outputs = protocol.evaluate(model, protocol.HeldOut(train, test, teacher, category, held_out))

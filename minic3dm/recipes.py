@@ -64,6 +64,10 @@ class Recipe:
         image_size: H = W of rendered images (None: the data's own size).
         n_train: training images the teacher is fitted on (synthetic data).
         steps: the step budget of a training run (``TrainConfig.max_steps``).
+        demo_steps: the steps ``python -m minic3dm.demo`` trains by default: a fixed count, so
+            that one seed gives one table on one install, chosen so that the whole demo (data,
+            teacher, training, evaluation, figures) fits about 5 minutes on 2 idle cores
+            (``benchmarks/RESULTS.md``, "Demo").
     """
 
     name: str | None
@@ -77,6 +81,7 @@ class Recipe:
     image_size: int | None = 64
     n_train: int = 2000
     steps: int = 1500
+    demo_steps: int = 700
 
     def __post_init__(self):
         if not isinstance(self.n_basis, int) or isinstance(self.n_basis, bool) or self.n_basis < 0:
@@ -90,7 +95,7 @@ class Recipe:
             raise ValueError(f"model names fields C3DMConfig does not have: {sorted(unknown)}")
         if self.fresh_pool and self.name is None:
             raise ValueError("fresh_pool needs a synthetic category (name) to render from")
-        for key in ("fresh_pool", "fresh_every", "predict_refine_steps", "n_train", "steps"):
+        for key in ("fresh_pool", "fresh_every", "predict_refine_steps", "n_train", "steps", "demo_steps"):
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < (0 if key == "fresh_pool" else 1):
                 raise ValueError(f"{key} must be an int >= {0 if key == 'fresh_pool' else 1}, got {value!r}")

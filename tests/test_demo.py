@@ -106,8 +106,8 @@ def test_the_car_demo_trains_the_car_recipe(monkeypatch, tmp_path):
     with pytest.raises(Stop):
         demo.main(SMALL[:-4] + ["--teacher-steps", "10", "--out", str(tmp_path / "out")])  # no --steps: the budget
     ((teacher, config, fresh_source),) = runs
-    assert_trains_with(recipes.get("car"), teacher, config, fresh_source, steps=recipes.get("car").steps)
-    assert config.max_minutes == 2.5 and config.features == "photometric" and config.model.phi_context
+    assert_trains_with(recipes.get("car"), teacher, config, fresh_source, steps=recipes.get("car").demo_steps)
+    assert config.max_minutes is None and config.features == "photometric" and config.model.phi_context
 
 
 @pytest.mark.slow

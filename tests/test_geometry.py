@@ -140,6 +140,28 @@ def test_rotation_distance_and_angle_hand_values():
     torch.testing.assert_close(G.rotation_angle(eye, tiny), torch.tensor(1e-9, dtype=f64), atol=1e-15, rtol=1e-6)
 
 
+def test_rotation_pseudo_huber_is_the_angle_far_and_quadratic_near_with_a_gradient_that_does_not_fade():
+    eye = torch.eye(3, dtype=f64)
+    eps = 0.05
+    for theta in (0.3, 1.0, 2.0):  # far: theta' - eps, theta' = 2 sin(theta / 2) the chordal angle
+        R = G.so3_exp(torch.tensor([0.0, theta, 0.0], dtype=f64))
+        chord = 2 * math.sin(theta / 2)
+        expected = eps * (math.sqrt(1 + (chord / eps) ** 2) - 1)
+        torch.testing.assert_close(G.rotation_pseudo_huber(eye, R, eps), torch.tensor(expected, dtype=f64))
+        assert abs(float(G.rotation_pseudo_huber(eye, R, eps)) - (chord - eps)) < eps ** 2 / chord
+    small = G.so3_exp(torch.tensor([0.0, 0.0, 1e-3], dtype=f64))  # near: theta^2 / (2 eps)
+    torch.testing.assert_close(G.rotation_pseudo_huber(eye, small, eps), torch.tensor(1e-6 / (2 * eps), dtype=f64),
+                               rtol=1e-3, atol=0)
+    # the gradient in theta stays near 1 at 10 deg, where 1 - cos(theta) has sin(theta) = 0.17
+    theta = torch.tensor(math.radians(10), dtype=f64, requires_grad=True)
+    R = G.so3_exp(torch.stack([theta * 0, theta, theta * 0]))
+    (grad,) = torch.autograd.grad(G.rotation_pseudo_huber(eye, R, eps), theta)
+    assert 0.95 < float(grad) < 1.0
+    zero = torch.zeros(3, dtype=f64, requires_grad=True)  # finite (zero) gradient at equal rotations
+    (grad,) = torch.autograd.grad(G.rotation_pseudo_huber(eye, G.so3_exp(zero), eps), zero)
+    assert torch.equal(grad, torch.zeros(3, dtype=f64))
+
+
 # ----------------------------------------------------------------------------- cameras
 
 K_HAND = torch.tensor([[100.0, 0.0, 32.0], [0.0, 50.0, 16.0], [0.0, 0.0, 1.0]], dtype=f64)

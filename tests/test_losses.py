@@ -197,6 +197,12 @@ def test_prior_loss_hand_value():
                           w_alpha=1.0, w_R=2.0, eps=0.1, w_basis=0.0)  # Table 1's "no basis"
     assert no_basis.item() == pytest.approx(ph(0.4, 0.1) + 2.0 * 0.5, rel=1e-9)
     assert not no_basis.requires_grad or torch.autograd.grad(no_basis, basis_map, allow_unused=True)[0] is None
+    # eps_R: the rotation term is the pseudo-Huber of the 60 deg angle's chord 2 sin 30 deg = 1
+    angle = prior_loss(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, (4, 4),
+                       w_alpha=1.0, w_R=2.0, eps=0.1, w_basis=0.0, eps_R=0.05)
+    assert angle.item() == pytest.approx(ph(0.4, 0.1) + 2.0 * ph(1.0, 0.05), rel=1e-6)
+    with pytest.raises(ValueError, match="eps_R must be a number > 0"):
+        prior_loss(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, (4, 4), eps_R=0.0)
 
 
 def test_prior_loss_rejects_visible_keypoint_outside_image():
@@ -350,6 +356,8 @@ def test_loss_weights_pick_repro_weight_by_camera_and_switch_terms_off():
         total_loss({**terms, "depth": torch.tensor(1.0)}, w, "orthographic")
     with pytest.raises(ValueError, match="w_percep"):
         LossWeights(w_percep=-1.0)
+    with pytest.raises(ValueError, match="eps_R must be None or > 0"):
+        LossWeights(eps_R=0.0)
 
 
 # ----------------------------------------------------------------------------- bad inputs

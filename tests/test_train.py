@@ -11,6 +11,7 @@ import torch
 
 from data_synth import get_category, make_dataset, view_rotation
 from minic3dm.features import FilterBankFeatures
+from minic3dm.geometry import rotation_angle
 from minic3dm.losses import LossWeights, ray_projection_loss, texture_loss
 from minic3dm.model import CameraSpec
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, fit_c3dpo
@@ -119,6 +120,24 @@ def test_min_k_term_trains_phi_b_and_the_heads(trained, car):
     grad_norm = lambda module: sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
     assert grad_norm(trained.phi) > 0 and grad_norm(trained.B) > 0 and grad_norm(trained.heads) > 0
     trained.zero_grad()
+
+
+def test_a_short_run_learns_the_training_poses_with_the_pseudo_huber_rotation_term(car):
+    """150 steps on the 12 tiny car images with ``eps_R`` set (the car recipe's rotation term):
+    the predicted R is 6.2 deg from the true rotation on average (seed 0; 6.9 and 9.8 on seeds
+    1 and 2), from 104 deg after one step. Asserted below 12 deg: a run whose global heads stop
+    learning the pose stays near 100."""
+    weights = LossWeights(mask_samples=100, percep_pixels=None, eps_R=0.05)
+    images = torch.stack([sample["image"] for sample in car.data])
+    masks = torch.stack([sample["mask"] for sample in car.data])
+    errors = {}
+    for steps in (1, 150):
+        model = train_c3dm(car.data, car.teacher, tiny_config(car.data, 5, max_steps=steps, weights=weights))
+        with torch.no_grad():
+            R = model.reconstruct(images, masks).R
+        errors[steps] = float(torch.rad2deg(rotation_angle(R, car.teacher.R)).mean())
+    assert errors[1] > 60, errors
+    assert errors[150] < 12, errors
 
 
 def test_the_car_setting_trains_its_context_layers_and_resumes_exactly(car, tmp_path):

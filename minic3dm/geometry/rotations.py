@@ -2,8 +2,11 @@
 uniform random rotations, and the distances ``d_eps`` (App. D Eq. 18) and the angle."""
 from __future__ import annotations
 
+import math
+
 import torch
 
+from minic3dm.geometry.penalties import pseudo_huber
 from minic3dm.validation import check_float
 
 
@@ -176,6 +179,29 @@ def rotation_distance(R: torch.Tensor, R_star: torch.Tensor, *, check: bool = Tr
         check_float(R, "R", (..., 3, 3))
         check_float(R_star, "R_star", (..., 3, 3))
     return (3 - (R * R_star).sum((-1, -2))) / 2  # tr(R^T R*) = sum_ij R_ij R*_ij
+
+
+def rotation_pseudo_huber(R: torch.Tensor, R_star: torch.Tensor, eps: float, *, check: bool = True) -> torch.Tensor:
+    """The pseudo-Huber penalty (footnote of Eq. 4) of the angle between R and R*, smooth everywhere.
+
+    The angle enters through ``||R - R*||_F / sqrt(2) = 2 sin(theta / 2)``, which equals theta
+    to 1% up to 28 deg and needs no arccos: ``eps (sqrt(1 + (2 sin(theta/2) / eps)^2) - 1)``,
+    about ``theta^2 / (2 eps)`` below ``eps`` and ``theta - eps`` above. Its gradient in theta
+    is about 1 for every error above ``eps``, where ``rotation_distance`` (``1 - cos theta``)
+    has ``sin theta``: 0.17 at 10 deg.
+
+    Args:
+        R, R_star: (..., 3, 3) rotation matrices, broadcastable against each other.
+        eps: threshold in radians, > 0.
+        check: validate the arguments (named errors).
+
+    Returns:
+        (...) penalties, 0 for equal rotations.
+    """
+    if check:
+        check_float(R, "R", (..., 3, 3))
+        check_float(R_star, "R_star", (..., 3, 3))
+    return pseudo_huber((R - R_star).flatten(-2) / math.sqrt(2), eps, check=check)
 
 
 def rotation_angle(R: torch.Tensor, R_star: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from minic3dm.geometry import pseudo_huber, rotation_distance
+from minic3dm.geometry import pseudo_huber, rotation_distance, rotation_pseudo_huber
 from minic3dm.losses.maps import check_eps, check_rotation, sample_at_pixels
 from minic3dm.validation import check_float
 
@@ -38,14 +38,15 @@ def _check_keypoints(keypoints, visibility, B: int, image_size: tuple[int, int])
 def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
                keypoints: torch.Tensor, visibility: torch.Tensor, basis_star: torch.Tensor,
                alpha_star: torch.Tensor, R_star: torch.Tensor, image_size: tuple[int, int],
-               w_alpha: float = 1.0, w_R: float = 1.0, eps: float = 0.1, w_basis: float = 1.0, *,
-               check: bool = True) -> torch.Tensor:
+               w_alpha: float = 1.0, w_R: float = 1.0, eps: float = 0.1, w_basis: float = 1.0,
+               eps_R: float | None = None, *, check: bool = True) -> torch.Tensor:
     """Eq. (4): ``L_pr = w_basis/|V*| sum_{k in V*} ||B(Phi(y_k)) - B*_k||_eps
     + w_alpha ||alpha - alpha*||_eps + w_R d_eps(R, R*)``.
 
     ``B(Phi(y_k))`` is the basis map sampled bilinearly at keypoint pixel ``y_k``; the
     pseudo-Huber norm is over all ``3 (D+1)`` entries of the basis (Frobenius). ``d_eps`` is
-    App. D Eq. (18), ``(3 - tr(R^T R*)) / 2``. Images without visible keypoints contribute
+    App. D Eq. (18), ``(3 - tr(R^T R*)) / 2``, or with ``eps_R`` the pseudo-Huber of the angle
+    (``geometry.rotation_pseudo_huber``, ``LossWeights.eps_R`` says why). Images without visible keypoints contribute
     only their alpha and R terms.
 
     Args:
@@ -60,6 +61,7 @@ def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
         w_alpha, w_R: weights of the alpha and rotation terms (App. F: 1 and 1 or 10).
         eps: pseudo-Huber threshold of the basis and alpha terms (canonical units).
         w_basis: weight of the basis term, 1 in the paper; 0 is Table 1's "no basis" ablation.
+        eps_R: None for App. D's rotation distance, else the angle's pseudo-Huber threshold (radians).
         check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
             inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
@@ -68,6 +70,8 @@ def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
     """
     if check:
         check_eps(eps)
+        if eps_R is not None:
+            check_eps(eps_R, "eps_R")
         check_float(basis_map, "basis_map", (None, 3, None, None, None), "(B, 3, D+1, H', W')")
         B, D1 = basis_map.shape[0], basis_map.shape[2]
         check_float(alpha, "alpha", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
@@ -88,5 +92,7 @@ def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
     if w_alpha:
         loss = loss + w_alpha * pseudo_huber(alpha - alpha_star, eps, check=False).mean()
     if w_R:
-        loss = loss + w_R * rotation_distance(R, R_star, check=False).mean()
+        d_R = (rotation_distance(R, R_star, check=False) if eps_R is None
+               else rotation_pseudo_huber(R, R_star, eps_R, check=False))
+        loss = loss + w_R * d_R.mean()
     return loss

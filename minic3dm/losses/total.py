@@ -27,6 +27,10 @@ class LossWeights:
             "no basis" ablation.
         w_alpha: alpha term inside L_pr. App. F: 1.
         w_R: rotation term d_eps(R, R*) inside L_pr. App. F: grid {1, 10}; 1 here.
+        eps_R: None: the rotation term is App. D's ``1 - cos theta`` (Eq. 18), whose gradient
+            ``sin theta`` fades as the error shrinks. Ours, a number: the pseudo-Huber of the
+            angle (``geometry.rotation_pseudo_huber``), radians: quadratic below ``eps_R``,
+            the angle itself above it, so the pull towards R* stays constant down to a few degrees.
         w_repro: projection self-consistency. None picks App. F's value by camera: 1 for
             perspective (the ray loss, App. C Eq. 16, residuals in canonical units) and 0.01
             for orthographic (Eq. 5, residuals in pixels). A number overrides both.
@@ -61,6 +65,7 @@ class LossWeights:
     w_basis: float = 1.0
     w_alpha: float = 1.0
     w_R: float = 1.0
+    eps_R: float | None = None
     w_repro: float | None = None
     w_percep: float = 0.1
     w_emb_align: float = 1.0
@@ -84,6 +89,8 @@ class LossWeights:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.w_repro is not None and not self.w_repro >= 0:
             raise ValueError(f"w_repro must be None or >= 0, got {self.w_repro!r}")
+        if self.eps_R is not None and not self.eps_R > 0:
+            raise ValueError(f"eps_R must be None or > 0, got {self.eps_R!r}")
         for name in ("eps_pr", "eps_repro", "eps_ray", "eps_percep", "eps_photo"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")

@@ -45,7 +45,8 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
     if w["pr"]:
         terms["pr"] = prior_loss(out.basis, out.alpha, out.R, batch["keypoints"], batch["keypoint_visibility"],
                                  basis_star.expand(B, -1, -1, -1), alpha_star, R_star, tuple(images.shape[-2:]),
-                                 weights.w_alpha, weights.w_R, weights.eps_pr, weights.w_basis, check=False)
+                                 weights.w_alpha, weights.w_R, weights.eps_pr, weights.w_basis, weights.eps_R,
+                                 check=False)
     if w["repro"]:
         repro = ray_projection_loss if cam == "perspective" else reprojection_loss
         eps = weights.eps_ray if cam == "perspective" else weights.eps_repro
