@@ -6,7 +6,7 @@ recipe's teacher (fitted once per seed and kept in ``--teachers``, so that the v
 seed share it), then one ``train_c3dm`` run per (seed, variant) for ``--steps`` steps, the
 recipe's fresh pools included. Each variant is ``NAME`` or ``NAME:field=value,field=value``,
 the fields those of ``LossWeights``, ``TrainConfig`` or ``C3DMConfig`` (the first that has
-the name), the values Python literals: ``geodesic:eps_R=0.05``, ``lr:lr=6e-4``. The name
+the name), the values Python literals: ``cosine:eps_R=None``, ``lr:lr=6e-4``. The name
 ``recipe`` is the recipe unchanged.
 
 Scored on the held-out images by ``protocol.score_model`` without d_pcl: the rotation error
@@ -15,7 +15,7 @@ error, d_depth and the colour error. Prints one markdown row per run as it finis
 mean over seeds per variant; ``--out FILE`` also keeps the rows as JSON lines.
 
 Run: ``python experiments/pose_sweep.py --seeds 100 101 --steps 1500 --workers 2 --variants recipe
-geodesic:eps_R=0.05`` (``--help`` for the rest).
+cosine:eps_R=None`` (``--help`` for the rest).
 """
 from __future__ import annotations
 

@@ -13,14 +13,18 @@ the same way everywhere:
     model = train_c3dm(train, teacher, recipe.train_config(train[0], teacher),
                        fresh_source=recipe.fresh_source())
 
-Why each value (the numbers are in ``benchmarks/RESULTS.md``, "C3DM recipes: the measurements
-behind them"):
+Why each value (the numbers are in ``benchmarks/RESULTS.md``, "Design choices: the measurements
+behind the defaults"):
 
 - ``car`` (perspective): teacher D = 3, not the category's 5 deformation modes (with D = 5
   C3DPO absorbs part of the viewpoint into the shape codes); ``w_percep`` 1 instead of App. F's
-  0.1 with ``w_R`` and ``w_emb_align`` at 1 (App. F's grid {1, 10}); the mask loss off (App. F);
+  0.1 with ``w_emb_align`` at 1 (App. F's grid {1, 10}); the mask loss off (App. F);
   raw colours in the appearance losses (``features="photometric"``) and Phi given the image's
-  context (``C3DMConfig.phi_context``), each of which lowered the car's depth error.
+  context (``C3DMConfig.phi_context``), each of which lowered the car's depth error; the rotation
+  term of L_pr as a pseudo-Huber of the angle (``LossWeights.eps_R`` 0.05 rad) instead of App. D's
+  ``1 - cos theta``, whose pull towards R* fades as the error shrinks, weighted ``w_R`` = 10
+  (App. F's grid): on car data seeds 102 and 103, which the benchmarks do not report, the held-out
+  rotation error fell from 32.4 / 11.6 deg to 6.7 / 8.7 deg at the same 1500 steps.
 - ``face`` (orthographic): App. F with the mask loss on; the filter bank beat raw colours.
 - ``bird`` (orthographic): App. F with the mask loss on; not tuned.
 - every synthetic category: fresh samples, a pool of 200 newly rendered images every 40 steps
@@ -146,7 +150,7 @@ class Recipe:
         return synthetic_source(self.name, image_size=image_size or self.image_size)
 
 
-CAR = Recipe("car", n_basis=3, weights=LossWeights(w_percep=1.0), features="photometric",
+CAR = Recipe("car", n_basis=3, weights=LossWeights(w_percep=1.0, w_R=10.0, eps_R=0.05), features="photometric",
              model={"phi_context": True})
 FACE = Recipe("face", n_basis=7, weights=LossWeights(w_mask=1.0))
 BIRD = Recipe("bird", n_basis=5, weights=LossWeights(w_mask=1.0))
