@@ -35,7 +35,7 @@ def test_every_recipe_names_a_category_and_builds_a_valid_config(name, car_sampl
 
 def test_the_car_and_face_recipes_are_the_measured_settings(car_sample):
     car, face = recipes.get("car"), recipes.get("face")
-    assert car.weights == LossWeights(w_percep=1.0) and car.weights.w_mask == 0.0
+    assert car.weights == LossWeights(w_percep=1.0, w_R=10.0, eps_R=0.05) and car.weights.w_mask == 0.0
     assert car.features == "photometric" and car.model == {"phi_context": True}
     config = car.train_config(car_sample, TEACHER_D3)
     assert config.model.phi_context and config.model.camera_model == "perspective" and config.model.image_size == 32
