@@ -37,8 +37,6 @@ from data_synth import get_category  # noqa: E402
 from minic3dm import recipes  # noqa: E402
 from minic3dm.cli.runs import load_teacher, save_teacher  # noqa: E402
 from minic3dm.evaluate import protocol  # noqa: E402
-from minic3dm.evaluate.baselines import teacher_frame  # noqa: E402
-from minic3dm.geometry import rotation_angle  # noqa: E402
 from minic3dm.losses import LossWeights  # noqa: E402
 from minic3dm.model import C3DMConfig  # noqa: E402
 from minic3dm.train import TrainConfig, train_c3dm  # noqa: E402
@@ -92,9 +90,7 @@ def run(job: tuple[str, int, str, int, Path]) -> dict:
     held = protocol.HeldOut(train, test, teacher, get_category(category), NO_CLOUDS)
     outputs = protocol.model_outputs(model, held)
     row = protocol.score_model(model, held, outputs=outputs)
-    frame = teacher_frame(held.category, teacher)
-    Z = torch.diag(torch.tensor([1.0, 1.0, float(torch.linalg.det(frame.M).sign())]))
-    errors = torch.rad2deg(rotation_angle(outputs["R"] @ frame.M, Z @ held.stack("R")))
+    errors = protocol.rotation_errors(outputs["R"], held)
     return {"seed": seed, "variant": variant, "name": name, "steps": len(model.history), "minutes": minutes,
             "rot err": float(errors.mean()), "rot median": float(errors.median()),
             "rot >30": float((errors > 30).float().mean()),

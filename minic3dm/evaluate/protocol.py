@@ -207,6 +207,14 @@ def model_outputs(model, held: HeldOut) -> dict:
     return out
 
 
+def rotation_errors(R: torch.Tensor, held: HeldOut) -> torch.Tensor:
+    """Per-image rotation error (degrees) of predicted rotations R (N, 3, 3) of the held-out images,
+    after the teacher-to-object similarity (``teacher_frame``); needs the category and the true R."""
+    frame = teacher_frame(held.category, held.teacher)
+    Z = torch.diag(torch.tensor([1.0, 1.0, float(torch.linalg.det(frame.M).sign())]))  # orthographic mirror
+    return torch.rad2deg(rotation_angle(R @ frame.M, Z @ held.stack("R")))  # (N,)
+
+
 def score_model(model, held: HeldOut, name: str = C3DM, outputs: dict | None = None) -> dict:
     """The row of one trained model: every metric of the module table that the data allows.
 
@@ -222,9 +230,7 @@ def score_model(model, held: HeldOut, name: str = C3DM, outputs: dict | None = N
     if out["Q"] is not None and held.has("kappa"):
         row["kappa err"] = canonical_map_error(out["kappa"], held.stack("kappa"), mask, alignment=out["Q"])
     if held.category is not None and held.has("R"):
-        frame = teacher_frame(held.category, held.teacher)
-        Z = torch.diag(torch.tensor([1.0, 1.0, float(torch.linalg.det(frame.M).sign())]))  # orthographic mirror
-        row["rot err"] = float(torch.rad2deg(rotation_angle(out["R"] @ frame.M, Z @ held.stack("R"))).mean())
+        row["rot err"] = float(rotation_errors(out["R"], held).mean())
     if held.has("mesh_vertices") and p.pcl_images:
         n = min(p.pcl_images, len(held.test))
         device = next(model.parameters()).device
