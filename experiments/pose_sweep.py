@@ -6,7 +6,8 @@ recipe's teacher (fitted once per seed and kept in ``--teachers``, so that the v
 seed share it), then one ``train_c3dm`` run per (seed, variant) for ``--steps`` steps, the
 recipe's fresh pools included. Each variant is ``NAME`` or ``NAME:field=value,field=value``,
 the fields those of ``LossWeights``, ``TrainConfig`` or ``C3DMConfig`` (the first that has
-the name), the values Python literals: ``cosine:eps_R=None``, ``lr:lr=6e-4``. The name
+the name), the values Python literals: ``cosine:eps_R=None``, ``lr:lr=6e-4``, ``s1:seed=1`` (the
+training seed, which is otherwise the data seed). The name
 ``recipe`` is the recipe unchanged.
 
 Scored on the held-out images by ``protocol.score_model`` without d_pcl: the rotation error
@@ -83,7 +84,7 @@ def run(job: tuple[str, int, str, int, Path]) -> dict:
     recipe = dataclasses.replace(recipe, model={**recipe.model, **model_changes}, steps=steps).with_weights(**weights)
     train, test = split(category, seed)
     teacher = load_teacher(folder / f"{category}_{seed}.pt")
-    config = recipe.train_config(train[0], teacher, seed=seed, progress=False, **train_changes)
+    config = recipe.train_config(train[0], teacher, **{"seed": seed, "progress": False, **train_changes})
     start = time.monotonic()
     model = train_c3dm(train, teacher, config, fresh_source=recipe.fresh_source())
     minutes = (time.monotonic() - start) / 60
