@@ -1,54 +1,63 @@
-"""Every checker accepts the library's function and rejects typical student mistakes, naming them."""
+"""Every checker passes the notebooks' own solutions, rejects typical student mistakes (naming them),
+refuses a solution that calls the library function it replaces, and tests the optional arguments
+whatever the student's signature."""
+import ast
+import functools
 import re
+import sys
+from pathlib import Path
 
+import nbformat
 import pytest
 import torch
 import torch.nn.functional as F
 
-from minic3dm import checks, evaluate, geometry, losses
+from minic3dm import checks, evaluate, exercises, geometry, losses, nets
 from minic3dm.checks import CheckFailed
-from minic3dm.nets import deform
+from minic3dm.checks._harness import library_function
 from minic3dm.nrsfm.factorization import _metric_upgrade
 
 torch.set_num_threads(1)
 
-
-# ----------------------------------------------------------------------------- references
-
-
-def rigid_factorization(W):
-    """Tomasi-Kanade with the metric upgrade, in the student signature of checks.factorization."""
-    U, s, Vh = torch.linalg.svd(W, full_matrices=False)
-    root = s[:3].sqrt()
-    M_hat, S_hat = U[:, :3] * root, root[:, None] * Vh[:3]
-    Q = _metric_upgrade(M_hat.reshape(-1, 2, 3).double()).to(W.dtype)
-    return M_hat @ Q, torch.linalg.solve(Q, S_hat)
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
-def procrustes(X, Y):
-    R, t, _ = geometry.procrustes(X[None], Y[None])
-    return R[0], t[0]
+# ----------------------------------------------------------------------------- the notebooks' solutions
 
 
-REFERENCES = {
-    "project_orthographic": geometry.project_orthographic, "project_perspective": geometry.project_perspective,
-    "rigid_factorization": rigid_factorization, "procrustes": procrustes, "pseudo_huber": geometry.pseudo_huber,
-    "rotation_6d_to_matrix": geometry.rotation_6d_to_matrix, "deform": deform, "prior_loss": losses.prior_loss,
-    "orthographic_translation": geometry.orthographic_translation,
-    "perspective_translation": geometry.perspective_translation, "ray_projection_loss": losses.ray_projection_loss,
-    "reprojection_loss": losses.reprojection_loss, "min_k_mean": losses.min_k_mean,
-    "sample_at_pixels": losses.sample_at_pixels, "emb_align_loss": losses.emb_align_loss,
-    "mask_loss": losses.mask_loss, "chamfer": evaluate.chamfer, "d_depth": evaluate.d_depth,
-}
+@functools.cache
+def notebook_solutions() -> dict:
+    """Exercise id -> the function its notebook's solution cell defines (the one its check cell
+    checks). Of each notebook only the imports and function definitions run, in cell order, so
+    the solutions see the names they see in the notebook, and no training runs."""
+    solutions = {}
+    for path in sorted(NOTEBOOKS.glob("[0-9][0-9]_*.ipynb")):
+        nb = nbformat.read(path, as_version=4)
+        namespace = {}
+        for i, cell in enumerate(nb.cells):
+            if cell.cell_type != "code":
+                continue
+            source = "\n".join(l for l in cell.source.splitlines() if not l.lstrip().startswith(("%", "!")))
+            kept = [n for n in ast.parse(source).body if isinstance(n, (ast.Import, ast.ImportFrom, ast.FunctionDef))]
+            exec(compile(ast.Module(kept, type_ignores=[]), f"{path.name}, cell {i}", "exec"), namespace)
+            exercise = exercises._grade_id(cell, "-solution")
+            if exercise:
+                name = re.fullmatch(r'checks\.check\("\w+", (\w+)\)', nb.cells[i + 1].source.strip()).group(1)
+                solutions[exercise] = namespace[name]
+    return solutions
 
 
-def test_every_exercise_has_a_reference_here():
-    assert set(REFERENCES) == set(checks.EXERCISES)
+def solution(exercise):
+    return notebook_solutions()[exercise]
 
 
-@pytest.mark.parametrize("exercise", list(REFERENCES))
-def test_library_function_passes(exercise, capsys):
-    checks.check(exercise, REFERENCES[exercise])
+def test_every_exercise_has_a_notebook_solution():
+    assert set(notebook_solutions()) == set(checks.EXERCISES) == set(checks.REPLACES)
+
+
+@pytest.mark.parametrize("exercise", list(checks.EXERCISES))
+def test_notebook_solution_passes(exercise, capsys):
+    checks.check(exercise, solution(exercise))
     assert capsys.readouterr().out.startswith(f"{exercise}: passed (")
 
 
@@ -64,6 +73,124 @@ def test_unknown_id_and_crashing_function():
         checks.check("nope", geometry.pseudo_huber)
     with pytest.raises(CheckFailed, match=r"chamfer: on .*raised ZeroDivisionError"):
         checks.check("chamfer", lambda a, b: 1 / 0)
+
+
+# ----------------------------------------------------------------------------- solutions that call the library
+
+
+def calls(name):
+    """A 'solution' that only calls the library function ``name``, with the exercise's signature."""
+    return lambda *args, **kwargs: library_function(name)(*args, **kwargs)
+
+
+def rigid_by_library(W):  # Tomasi-Kanade with the library's metric upgrade
+    U, s, Vh = torch.linalg.svd(W, full_matrices=False)
+    root = s[:3].sqrt()
+    M_hat, S_hat = U[:, :3] * root, root[:, None] * Vh[:3]
+    Q = _metric_upgrade(M_hat.reshape(-1, 2, 3).double()).to(W.dtype)
+    return M_hat @ Q, torch.linalg.solve(Q, S_hat)
+
+
+def procrustes_by_library(X, Y):
+    R, t, _ = geometry.procrustes(X[None], Y[None])
+    return R[0], t[0]
+
+
+LIBRARY_CALLS = {exercise: calls(names[0]) for exercise, names in checks.REPLACES.items() if names}
+LIBRARY_CALLS.update(rigid_factorization=rigid_by_library, procrustes=procrustes_by_library)
+CALLED = {exercise: names[0] for exercise, names in checks.REPLACES.items() if names}
+CALLED.update(rigid_factorization="minic3dm.nrsfm.factorization._metric_upgrade")
+
+
+def refusal(name):
+    return re.escape(f"your solution calls {name}, the function this exercise asks you to write")
+
+
+@pytest.mark.parametrize("exercise", list(LIBRARY_CALLS))
+def test_a_solution_that_calls_the_library_is_refused(exercise, capsys):
+    checks.EXERCISES[exercise](LIBRARY_CALLS[exercise])  # a right answer, outside check()'s watch
+    with pytest.raises(CheckFailed, match=rf"^{exercise}: {refusal(CALLED[exercise])}"):
+        checks.check(exercise, LIBRARY_CALLS[exercise])
+    assert "passed" not in capsys.readouterr().out
+
+
+SAME_SIGNATURE = [e for e in LIBRARY_CALLS if e not in ("rigid_factorization", "procrustes")]
+
+
+@pytest.mark.parametrize("exercise", SAME_SIGNATURE)
+def test_the_library_function_itself_is_refused(exercise):
+    with pytest.raises(CheckFailed, match=refusal(checks.REPLACES[exercise][0])):
+        checks.check(exercise, library_function(checks.REPLACES[exercise][0]))
+
+
+def ray_by_alias(X, R, masks, K, eps=0.05):
+    from minic3dm.losses.reprojection import ray_projection_loss as written_elsewhere
+    return written_elsewhere(X, R, masks, K, eps)
+
+
+def ortho_by_dispatch(X, K=None):  # geometry.project calls project_orthographic
+    return geometry.project(X, K, "orthographic")
+
+
+def d_depth_by_kernel(pred_depth, gt_depth, mask, flip=False, relative=False):  # the private kernel of d_depth
+    import numpy as np
+    from minic3dm.evaluate.depth import _normalised_error
+    m = np.asarray(mask, dtype=bool)
+    p, g = np.asarray(pred_depth, dtype=float)[m], np.asarray(gt_depth, dtype=float)[m]
+    e = min(_normalised_error(p, g), _normalised_error(-p, g)) if flip else _normalised_error(p, g)
+    return e / g.std() if relative else e
+
+
+def prior_by_rotation_distance(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size,
+                               w_alpha=1.0, w_R=1.0, eps=0.1):  # d_eps is part of the exercise
+    rest = prior_own(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size, w_alpha,
+                     0.0, eps)
+    return rest + w_R * geometry.rotation_distance(R, R_star).mean()
+
+
+ALIASES = [("ray_projection_loss", ray_by_alias, "minic3dm.losses.ray_projection_loss"),
+           ("ray_projection_loss", functools.partial(losses.ray_projection_loss), "minic3dm.losses.ray_projection_loss"),
+           ("project_orthographic", ortho_by_dispatch, "minic3dm.geometry.project_orthographic"),
+           ("d_depth", d_depth_by_kernel, "minic3dm.evaluate.depth._normalised_error"),
+           ("prior_loss", prior_by_rotation_distance, "minic3dm.geometry.rotation_distance"),
+           ("deform", nets.deform, "minic3dm.nets.deform")]
+
+
+@pytest.mark.parametrize("exercise, fn, name", ALIASES, ids=[f"{e}-{n}" for e, _, n in ALIASES])
+def test_aliases_wrappers_and_kernels_are_refused(exercise, fn, name):
+    with pytest.raises(CheckFailed, match=refusal(name)):
+        checks.check(exercise, fn)
+
+
+def test_the_watch_ends_with_the_check(capsys):
+    with pytest.raises(CheckFailed, match="your solution calls"):
+        checks.check("pseudo_huber", geometry.pseudo_huber)
+    assert sys.getprofile() is None
+    assert checks._harness._refused == {}
+    geometry.pseudo_huber(torch.ones(2, 3), 1.0)  # the library works as before
+    checks.check("pseudo_huber", solution("pseudo_huber"))
+    assert "pseudo_huber: passed" in capsys.readouterr().out
+
+
+def test_the_watch_leaves_another_profiler_in_place():
+    def profiler(frame, event, arg):
+        pass
+
+    sys.setprofile(profiler)
+    try:
+        checks.check("pseudo_huber", solution("pseudo_huber"))
+        assert sys.getprofile() is profiler
+    finally:
+        sys.setprofile(None)
+
+
+def test_the_helpers_an_exercise_builds_on_stay_allowed():
+    """The notebook's ray_projection_loss calls geometry.perspective_translation and pixel_rays, and the
+    perspective translation calls geometry.ray_distance: none of them is what the exercise replaces."""
+    names = solution("ray_projection_loss").__code__.co_names
+    assert {"geometry", "perspective_translation", "pixel_rays"} <= set(names)
+    assert "ray_distance" in geometry.perspective_translation.__code__.co_names
+    checks.check("ray_projection_loss", solution("ray_projection_loss"))
 
 
 # ----------------------------------------------------------------------------- mistakes
@@ -92,11 +219,11 @@ def r6d_no_gram_schmidt(d6):
 
 
 def r6d_rows(d6):
-    return geometry.rotation_6d_to_matrix(d6).transpose(-1, -2)
+    return solution("rotation_6d_to_matrix")(d6).transpose(-1, -2)
 
 
 def r6d_wrong_cross(d6):
-    R = geometry.rotation_6d_to_matrix(d6)
+    R = solution("rotation_6d_to_matrix")(d6)
     return torch.stack([R[..., 0], R[..., 1], torch.linalg.cross(R[..., 1], R[..., 0], dim=-1)], -1)
 
 
@@ -117,7 +244,7 @@ def persp_no_principal_point(X, K):
 
 
 def ortho_t_wrong_sign(X_rot, y, weights):
-    return -geometry.orthographic_translation(X_rot, y, weights)
+    return -solution("orthographic_translation")(X_rot, y, weights)
 
 
 def ortho_t_no_weights(X_rot, y, weights):
@@ -126,23 +253,27 @@ def ortho_t_no_weights(X_rot, y, weights):
 
 
 def persp_t_wrong_sign(X_rot, rays, weights, damping=1e-6):
-    return -geometry.perspective_translation(X_rot, rays, weights, damping)
+    return -solution("perspective_translation")(X_rot, rays, weights, damping)
 
 
-def persp_t_no_weights(X_rot, rays, weights):
-    eye = torch.eye(3, dtype=X_rot.dtype)
-    I_G = eye - rays[..., :, None] * rays[..., None, :]
-    return torch.linalg.solve(I_G.sum(1), -(I_G @ X_rot[..., None])[..., 0].sum(1))
+def persp_t_no_weights(X_rot, rays, weights, damping=1e-6):
+    return solution("perspective_translation")(X_rot, rays, torch.ones_like(weights), damping)
 
 
-def persp_t_eq17(X_rot, rays, weights):  # Eq. (17) exactly, no damping argument: correct
+def persp_t_eq17(X_rot, rays, weights):  # Eq. (17) exactly, the damping argument dropped
     eye = torch.eye(3, dtype=X_rot.dtype)
     I_G = weights[..., None, None] * (eye - rays[..., :, None] * rays[..., None, :])
     return torch.linalg.solve(I_G.sum(1), -(I_G @ X_rot[..., None])[..., 0].sum(1))
 
 
+def persp_t_ignores_damping(X_rot, rays, weights, damping=1e-6):  # least squares, damping never used
+    eye = torch.eye(3, dtype=X_rot.dtype)
+    I_G = weights[..., None, None] * (eye - rays[..., :, None] * rays[..., None, :])
+    return torch.linalg.lstsq(I_G.sum(1), -(I_G @ X_rot[..., None])[..., 0].sum(1)[..., None]).solution[..., 0]
+
+
 def repro_no_mask(X, R, masks, K, eps=1.0):
-    return losses.reprojection_loss(X, R, torch.ones_like(masks), K, eps)
+    return solution("reprojection_loss")(X, R, torch.ones_like(masks), K, eps)
 
 
 def repro_no_half_pixel(X, R, masks, K, eps=1.0):
@@ -157,12 +288,20 @@ def repro_no_half_pixel(X, R, masks, K, eps=1.0):
 
 
 def repro_wrong_sign(X, R, masks, K, eps=1.0):
-    out = losses.reprojection_loss(X, R, masks, K, eps)
+    out = solution("reprojection_loss")(X, R, masks, K, eps)
     return out.loss * 1.0, -out.t
 
 
+def repro_without_eps(X, R, masks, K):
+    return solution("reprojection_loss")(X, R, masks, K)
+
+
+def repro_ignores_eps(X, R, masks, K, eps=1.0):
+    return solution("reprojection_loss")(X, R, masks, K)
+
+
 def min_k_uses_invalid(d, k, valid):
-    return losses.min_k_mean(d, k, torch.ones_like(valid))
+    return solution("min_k_mean")(d, k, torch.ones_like(valid))
 
 
 def min_k_divides_by_k(d, k, valid):
@@ -205,11 +344,11 @@ def chamfer_cdist(a, b):  # a correct torch implementation
     return 0.5 * (d.min(0).values.mean() + d.min(1).values.mean())
 
 
-def d_depth_unnormalised(pred_depth, gt_depth, mask):
+def d_depth_unnormalised(pred_depth, gt_depth, mask, flip=False, relative=False):
     return (pred_depth[mask] - gt_depth[mask]).abs().mean()
 
 
-def d_depth_whole_image(pred_depth, gt_depth, mask):
+def d_depth_whole_image(pred_depth, gt_depth, mask, flip=False, relative=False):
     p, g = pred_depth[mask], gt_depth[mask]
     return ((p - pred_depth.mean()) / pred_depth.std() * gt_depth.std() + gt_depth.mean() - g).abs().mean()
 
@@ -233,19 +372,19 @@ def procrustes_no_det(X, Y):
 
 
 def procrustes_transposed(X, Y):
-    R, t = procrustes(X, Y)
+    R, t = solution("procrustes")(X, Y)
     return R.T, Y.mean(0) - R.T @ X.mean(0)
 
 
 def procrustes_batched(X, Y):  # the library's batched signature: accepted too
     if X.dim() != 3:
         raise ValueError("X must have shape (B, N, 3)")
-    R, t, _ = geometry.procrustes(X, Y)
-    return R, t
+    R, t = zip(*(solution("procrustes")(x, y) for x, y in zip(X, Y)))
+    return torch.stack(R), torch.stack(t)
 
 
 def deform_no_mean(basis, alpha):
-    return deform(basis, alpha) - (basis[:, :, 0] if basis.dim() == 5 else basis[..., 0])
+    return solution("deform")(basis, alpha) - (basis[:, :, 0] if basis.dim() == 5 else basis[..., 0])
 
 
 def prior_own(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size, w_alpha=1.0,
@@ -280,7 +419,24 @@ def prior_squared(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_
     read = losses.sample_at_pixels(basis_map.flatten(1, 2), y, image_size).unflatten(-1, (3, basis_map.shape[2]))
     v = visibility.to(read.dtype)
     basis = ((((read - basis_star) ** 2).sum((2, 3)) * v).sum(1) / v.sum(1).clamp(min=1)).mean()
-    return basis + w_alpha * ((alpha - alpha_star) ** 2).sum(-1).mean() + w_R * geometry.rotation_distance(R, R_star).mean()
+    d = (3 - (R.transpose(-1, -2) @ R_star).diagonal(dim1=-2, dim2=-1).sum(-1)) / 2
+    return basis + w_alpha * ((alpha - alpha_star) ** 2).sum(-1).mean() + w_R * d.mean()
+
+
+def prior_without_weights(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size):
+    return prior_own(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size)
+
+
+def prior_ignores_eps(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size,
+                      w_alpha=1.0, w_R=1.0, eps=0.1):
+    return prior_own(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size, w_alpha,
+                     w_R)
+
+
+def prior_ignores_w_R(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size,
+                      w_alpha=1.0, w_R=1.0, eps=0.1):
+    return prior_own(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size, w_alpha,
+                     1.0, eps)
 
 
 def mask_own(basis_sphere, alpha, R, t, masks, K, camera_model, radius=2):  # off-image points set explicitly: correct
@@ -296,16 +452,24 @@ def mask_own(basis_sphere, alpha, R, t, masks, K, camera_model, radius=2):  # of
 
 
 def mask_no_mean(basis_sphere, alpha, R, t, masks, K, camera_model, radius=2):
-    return losses.mask_loss(basis_sphere * torch.tensor([0.0] + [1.0] * alpha.shape[1], dtype=basis_sphere.dtype),
-                            alpha, R, t, masks, K, camera_model, radius)
+    no_mean = basis_sphere * torch.tensor([0.0] + [1.0] * alpha.shape[1], dtype=basis_sphere.dtype)
+    return solution("mask_loss")(no_mean, alpha, R, t, masks, K, camera_model, radius)
 
 
 def mask_inside(basis_sphere, alpha, R, t, masks, K, camera_model, radius=2):
-    return 1 - losses.mask_loss(basis_sphere, alpha, R, t, masks, K, camera_model, radius)
+    return 1 - solution("mask_loss")(basis_sphere, alpha, R, t, masks, K, camera_model, radius)
 
 
 def mask_hard(basis_sphere, alpha, R, t, masks, K, camera_model, radius=2):
-    return losses.mask_loss(basis_sphere, alpha, R, t, masks, K, camera_model, 0)
+    return solution("mask_loss")(basis_sphere, alpha, R, t, masks, K, camera_model, 0)
+
+
+def mask_without_radius(basis_sphere, alpha, R, t, masks, K, camera_model):
+    return solution("mask_loss")(basis_sphere, alpha, R, t, masks, K, camera_model)
+
+
+def mask_ignores_radius(basis_sphere, alpha, R, t, masks, K, camera_model, radius=2):
+    return solution("mask_loss")(basis_sphere, alpha, R, t, masks, K, camera_model)
 
 
 def _ray_parts(X, R, masks, K, unit=True):
@@ -333,7 +497,31 @@ def ray_along(X, R, masks, K, eps=0.05):
 
 
 def ray_no_mask(X, R, masks, K, eps=0.05):
-    return losses.ray_projection_loss(X, R, torch.ones_like(masks), K, eps)
+    return ray_own(X, R, torch.ones_like(masks), K, eps)
+
+
+def ray_ignores_eps(X, R, masks, K, eps=0.05):
+    return ray_own(X, R, masks, K)
+
+
+def huber_without_dim(z, eps):
+    return solution("pseudo_huber")(z, eps)
+
+
+def huber_ignores_dim(z, eps, dim=-1):
+    return solution("pseudo_huber")(z, eps)
+
+
+def d_depth_without_flip(pred_depth, gt_depth, mask, relative=False):
+    return solution("d_depth")(pred_depth, gt_depth, mask, relative=relative)
+
+
+def d_depth_ignores_flip(pred_depth, gt_depth, mask, flip=False, relative=False):
+    return solution("d_depth")(pred_depth, gt_depth, mask, relative=relative)
+
+
+def d_depth_ignores_relative(pred_depth, gt_depth, mask, flip=False, relative=False):
+    return solution("d_depth")(pred_depth, gt_depth, mask, flip=flip)
 
 
 def ray_unit_less(X, R, masks, K, eps=0.05):
@@ -342,8 +530,7 @@ def ray_unit_less(X, R, masks, K, eps=0.05):
     return losses.ProjectionLoss(((per_pixel * w).sum(1) / w.sum(1)).mean(), t)
 
 
-CORRECT_ALTERNATIVES = [("pseudo_huber", huber_naive), ("perspective_translation", persp_t_eq17),
-                        ("chamfer", chamfer_cdist), ("procrustes", procrustes_batched), ("prior_loss", prior_own),
+CORRECT_ALTERNATIVES = [("pseudo_huber", huber_naive), ("chamfer", chamfer_cdist), ("procrustes", procrustes_batched), ("prior_loss", prior_own),
                         ("mask_loss", mask_own), ("ray_projection_loss", ray_own)]
 
 
@@ -409,3 +596,44 @@ def test_mistake_is_rejected_with_its_hint(exercise, fn, hint):
 
 def test_every_exercise_has_a_rejected_mistake():
     assert {e for e, _, _ in MISTAKES} == set(checks.EXERCISES)
+
+
+# ----------------------------------------------------------------------------- optional arguments
+
+OPTIONAL_ARGUMENTS = [
+    ("pseudo_huber", huber_without_dim, "no parameter `dim`"),
+    ("pseudo_huber", huber_ignores_dim, "on z (2, 4, 5) with dim=1"),
+    ("perspective_translation", persp_t_eq17, "no parameter `damping`"),
+    ("perspective_translation", persp_t_ignores_damping, "damping ignored"),
+    ("reprojection_loss", repro_without_eps, "no parameter `eps`"),
+    ("reprojection_loss", repro_ignores_eps, "eps ignored"),
+    ("ray_projection_loss", ray_ignores_eps, "eps ignored"),
+    ("prior_loss", prior_without_weights, "no parameter `w_alpha`, `w_R`, `eps`"),
+    ("prior_loss", prior_ignores_eps, "eps ignored"),
+    ("prior_loss", prior_ignores_w_R, "w_R ignored"),
+    ("mask_loss", mask_without_radius, "no parameter `radius`"),
+    ("mask_loss", mask_ignores_radius, "radius ignored"),
+    ("d_depth", d_depth_without_flip, "no parameter `flip`"),
+    ("d_depth", d_depth_ignores_flip, "flip=True ignored"),
+    ("d_depth", d_depth_ignores_relative, "relative=True ignored"),
+]
+
+
+@pytest.mark.parametrize("exercise, fn, hint", OPTIONAL_ARGUMENTS, ids=[f.__name__ for _, f, _ in OPTIONAL_ARGUMENTS])
+def test_an_optional_argument_dropped_or_ignored_is_refused(exercise, fn, hint):
+    with pytest.raises(CheckFailed) as failure:
+        checks.check(exercise, fn)
+    message = str(failure.value)
+    assert message.startswith(f"{exercise}: "), message
+    assert hint in message, message
+
+
+def test_a_dropped_argument_names_the_signature_to_keep():
+    with pytest.raises(CheckFailed) as failure:
+        checks.check("d_depth", d_depth_without_flip)
+    assert "keep the signature d_depth(pred_depth, gt_depth, mask, flip=False, relative=False)" in str(failure.value)
+
+
+def test_every_optional_argument_of_the_issue_is_tested():
+    assert {e for e, _, _ in OPTIONAL_ARGUMENTS} == {"pseudo_huber", "perspective_translation", "reprojection_loss",
+                                                     "ray_projection_loss", "prior_loss", "mask_loss", "d_depth"}

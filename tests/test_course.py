@@ -2,8 +2,8 @@
 and, read without executing them (the test command runs them), the real course notebooks.
 
 Kernel start-up dominates, so only two kernels run: the student notebook executed strictly,
-and one notebook that chains the solution, student and one-wrong versions, graded through
-the command line and split into its three parts.
+and one notebook that chains the solution, student, one-wrong and one-library-call versions,
+graded through the command line and split into its four parts.
 """
 import json
 import re
@@ -18,6 +18,7 @@ from minic3dm import checks, course, exercises
 FIXTURE = Path(__file__).parent / "fixtures" / "exercises_solution.ipynb"
 IDS = ["pseudo_huber", "chamfer", "deform"]
 ONE_SIDED = "    return torch.cdist(a, b).min(0).values.mean()"
+LIBRARY_DEFORM = ["    from minic3dm.nets import deform as library_deform", "    return library_deform(basis, alpha)"]
 
 
 def solution_lines(nb) -> list[str]:
@@ -88,15 +89,19 @@ def test_student_notebook_stops_at_the_first_exercise(student):
 
 
 @pytest.mark.slow
-def test_check_reports_solved_unsolved_and_one_wrong(student, tmp_path, capsys):
+def test_check_reports_solved_unsolved_one_wrong_and_one_library_call(student, tmp_path, capsys):
+    def replace_solution(nb, function, lines):
+        cell = next(c for c in nb.cells if c.source.startswith(f"def {function}"))
+        body = cell.source.splitlines()
+        begin = body.index("    " + course.BEGIN)
+        cell.source = "\n".join(body[: begin + 1] + lines + body[body.index("    " + course.END):])
+        return nb
+
     solved = nbformat.read(FIXTURE, as_version=4)
     unsolved = nbformat.read(student, as_version=4)
-    wrong = nbformat.read(FIXTURE, as_version=4)
-    chamfer_cell = next(c for c in wrong.cells if c.source.startswith("def chamfer"))
-    body = chamfer_cell.source.splitlines()
-    begin = body.index("    " + course.BEGIN)
-    chamfer_cell.source = "\n".join(body[: begin + 1] + [ONE_SIDED] + body[body.index("    " + course.END):])
-    cells = solved.cells + unsolved.cells + wrong.cells
+    wrong = replace_solution(nbformat.read(FIXTURE, as_version=4), "chamfer", [ONE_SIDED])
+    library = replace_solution(nbformat.read(FIXTURE, as_version=4), "deform", LIBRARY_DEFORM)
+    cells = solved.cells + unsolved.cells + wrong.cells + library.cells
     for i, cell in enumerate(cells):
         cell.id = f"cell-{i}"
     chained = nbformat.v4.new_notebook(cells=cells, metadata=solved.metadata)
@@ -105,12 +110,14 @@ def test_check_reports_solved_unsolved_and_one_wrong(student, tmp_path, capsys):
 
     assert course.main(["check", str(path), "--json", "--timeout", "120"]) == 1
     report = json.loads(capsys.readouterr().out)
-    assert [r["id"] for r in report] == IDS * 3
-    solved_part, unsolved_part, wrong_part = report[:3], report[3:6], report[6:]
+    assert [r["id"] for r in report] == IDS * 4
+    solved_part, unsolved_part, wrong_part, library_part = report[:3], report[3:6], report[6:9], report[9:]
     assert [r["status"] for r in solved_part] == ["passed"] * 3
     assert [r["status"] for r in unsolved_part] == ["not attempted"] * 3
     assert [r["status"] for r in wrong_part] == ["passed", "failed", "passed"]
     assert "one-sided" in wrong_part[1]["message"]
+    assert [r["status"] for r in library_part] == ["passed", "passed", "failed"]
+    assert "your solution calls minic3dm.nets.deform" in library_part[2]["message"]
 
 
 def test_exit_status_and_text_report(monkeypatch, capsys):

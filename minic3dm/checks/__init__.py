@@ -6,7 +6,9 @@ and edge cases, and compares the outputs. A correct answer prints one line,
 input, the expected and the obtained value and, when the answer is what a typical mistake
 gives, the likely cause; a stub that raises ``NotImplementedError`` lets it through (the
 exercise is "not attempted"). The student's function has the library function's signature,
-except for ``rigid_factorization`` and ``procrustes`` (see ``checks.factorization``).
+except for ``rigid_factorization`` and ``procrustes`` (see ``checks.factorization``); its
+optional arguments are tested whatever the student's signature says. A solution that calls the
+library function it replaces (``REPLACES``), under any name, is refused.
 
 | id | notebook | library reference | checker module |
 |---|---|---|---|
@@ -26,7 +28,7 @@ from __future__ import annotations
 from typing import Callable
 
 from minic3dm.checks import c3dm_losses, factorization, maps, metrics, projection, rotations
-from minic3dm.checks._harness import CheckFailed
+from minic3dm.checks._harness import CheckFailed, refusing
 
 #: Exercise id -> checker, in course order. A checker takes the student's function, raises
 #: CheckFailed on a wrong answer and returns a short summary of what it tested.
@@ -51,6 +53,33 @@ EXERCISES: dict[str, Callable[[Callable], str]] = {
     "d_depth": metrics.check_d_depth,
 }
 
+#: Exercise id -> the library functions it asks the student to write, by dotted name. During the
+#: check, a call of the student's function that enters one of them (directly, under another name,
+#: or through another library function) is refused (``_harness.refusing``). Each list holds the
+#: function the exercise replaces and the private kernel that does its work, where there is one;
+#: the helpers an exercise builds on (e.g. ``geometry.perspective_translation`` in
+#: ``ray_projection_loss``) stay allowed.
+REPLACES: dict[str, tuple[str, ...]] = {
+    "project_orthographic": ("minic3dm.geometry.project_orthographic",),
+    "project_perspective": ("minic3dm.geometry.project_perspective",),
+    "rigid_factorization": ("minic3dm.nrsfm.fit_rigid_factorization", "minic3dm.nrsfm.factorization._metric_upgrade"),
+    "procrustes": ("minic3dm.geometry.procrustes",),
+    "pseudo_huber": ("minic3dm.geometry.pseudo_huber",),
+    "rotation_6d_to_matrix": ("minic3dm.geometry.rotation_6d_to_matrix",),
+    "deform": ("minic3dm.nets.deform",),
+    "prior_loss": ("minic3dm.losses.prior_loss", "minic3dm.geometry.rotation_distance"),  # d_eps is part of Eq. (4)
+    "orthographic_translation": ("minic3dm.geometry.orthographic_translation",),
+    "perspective_translation": ("minic3dm.geometry.perspective_translation",),
+    "ray_projection_loss": ("minic3dm.losses.ray_projection_loss",),
+    "reprojection_loss": ("minic3dm.losses.reprojection_loss",),
+    "min_k_mean": ("minic3dm.losses.min_k_mean",),
+    "sample_at_pixels": ("minic3dm.losses.sample_at_pixels",),
+    "emb_align_loss": ("minic3dm.losses.emb_align_loss",),
+    "mask_loss": ("minic3dm.losses.mask_loss",),
+    "chamfer": ("minic3dm.evaluate.chamfer",),
+    "d_depth": ("minic3dm.evaluate.d_depth", "minic3dm.evaluate.depth._normalised_error"),
+}
+
 
 def check(exercise_id: str, fn: Callable) -> None:
     """Checks the student's ``fn`` for exercise ``exercise_id`` and prints ``<id>: passed (...)``.
@@ -61,7 +90,7 @@ def check(exercise_id: str, fn: Callable) -> None:
 
     Raises:
         ValueError: for an unknown id or a non-callable ``fn``.
-        CheckFailed: on a wrong answer, with a hint.
+        CheckFailed: on a wrong answer, with a hint, or a solution that calls what it replaces.
         NotImplementedError: from ``fn``, unchanged (the exercise is not attempted).
     """
     if exercise_id not in EXERCISES:
@@ -69,10 +98,11 @@ def check(exercise_id: str, fn: Callable) -> None:
     if not callable(fn):
         raise ValueError(f"fn must be the function to check, got {type(fn).__name__}")
     try:
-        summary = EXERCISES[exercise_id](fn)
+        with refusing(REPLACES[exercise_id]):
+            summary = EXERCISES[exercise_id](fn)
     except CheckFailed as failure:
         raise CheckFailed(f"{exercise_id}: {failure}") from None
     print(f"{exercise_id}: passed ({summary})")
 
 
-__all__ = ["CheckFailed", "EXERCISES", "check"]
+__all__ = ["CheckFailed", "EXERCISES", "REPLACES", "check"]

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from minic3dm import geometry, losses
-from minic3dm.checks._harness import CheckFailed, accepts, as_tensor, call, compare
+from minic3dm.checks._harness import CheckFailed, as_tensor, call, compare, require_parameters
 
 f64 = torch.float64
 
@@ -70,30 +70,35 @@ def _prior_variant(basis_map, alpha, R, keypoints, visibility, basis_star, alpha
 
 def check_prior_loss(fn) -> str:
     """``prior_loss(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star,
-    image_size[, w_alpha, w_R, eps])`` -> (), Eq. (4) with d_eps = (3 - tr(R^T R*)) / 2.
+    image_size, w_alpha=1.0, w_R=1.0, eps=0.1)`` -> (), Eq. (4) with d_eps = (3 - tr(R^T R*)) / 2.
 
     Inputs from ``_prior_inputs``: partial visibility, an image with no visible keypoint, a half
-    turn and a small rotation. Cases (when the function takes the weights): each term alone
-    (``w_alpha = w_R = 0``; ``w_R = 1`` alone added; ``w_alpha = 1`` alone added), App. F's
-    weights with ``eps = 0.5``, the library defaults; and the invisible keypoints set to NaN
-    (they must be ignored, not read).
+    turn and a small rotation. Cases (the function must take the weights and eps): each term
+    alone (``w_alpha = w_R = 0``; ``w_R = 1`` alone added; ``w_alpha = 1`` alone added), App. F's
+    weights, ``eps = 0.5``, the library defaults (nothing passed); and the invisible keypoints
+    set to NaN (they must be ignored, not read).
     """
+    require_parameters(fn, ("w_alpha", "w_R", "eps"), "prior_loss(basis_map, alpha, R, keypoints, visibility, "
+                       "basis_star, alpha_star, R_star, image_size, w_alpha=1.0, w_R=1.0, eps=0.1)")
     g = torch.Generator().manual_seed(40)
     args = _prior_inputs(g)
-    weights = accepts(fn, "w_alpha") and accepts(fn, "w_R")
-    cases = [("the defaults (w_alpha = w_R = 1, eps = 0.1)", {})]
-    if weights:
-        cases = [("the basis term alone (w_alpha = 0, w_R = 0)", dict(w_alpha=0.0, w_R=0.0)),
-                 ("basis and rotation terms (w_alpha = 0, w_R = 1)", dict(w_alpha=0.0, w_R=1.0)),
-                 ("basis and alpha terms (w_alpha = 1, w_R = 0)", dict(w_alpha=1.0, w_R=0.0)),
-                 ("w_alpha = 1, w_R = 10", dict(w_alpha=1.0, w_R=10.0))] + cases
-        if accepts(fn, "eps"):
-            cases.append(("w_alpha = 1, w_R = 1, eps = 0.5", dict(w_alpha=1.0, w_R=1.0, eps=0.5)))
+    cases = [("the basis term alone (w_alpha = 0, w_R = 0)", dict(w_alpha=0.0, w_R=0.0)),
+             ("basis and rotation terms (w_alpha = 0, w_R = 1)", dict(w_alpha=0.0, w_R=1.0)),
+             ("basis and alpha terms (w_alpha = 1, w_R = 0)", dict(w_alpha=1.0, w_R=0.0)),
+             ("w_alpha = 1, w_R = 10", dict(w_alpha=1.0, w_R=10.0)),
+             ("the defaults (nothing passed: w_alpha = w_R = 1, eps = 0.1)", {}),
+             ("w_alpha = 1, w_R = 1, eps = 0.5", dict(w_alpha=1.0, w_R=1.0, eps=0.5))]
     for case, kwargs in cases:
         expected = losses.prior_loss(*args, **kwargs)
         w_alpha, w_R, eps = kwargs.get("w_alpha", 1.0), kwargs.get("w_R", 1.0), kwargs.get("eps", 0.1)
         variant = lambda **mistake: _prior_variant(*args, w_alpha, w_R, eps, **mistake)
         mistakes = [
+            ("eps ignored: every pseudo-Huber penalty of Eq. (4) takes the eps passed in",
+             lambda: _prior_variant(*args, w_alpha, w_R, 0.1) if eps != 0.1 else None),
+            ("w_R ignored: the rotation term is weighted by the w_R passed in",
+             lambda: _prior_variant(*args, w_alpha, 1.0, eps) if w_R != 1 else None),
+            ("w_alpha ignored: the alpha term is weighted by the w_alpha passed in",
+             lambda: _prior_variant(*args, 1.0, w_R, eps) if w_alpha != 1 else None),
             ("used the invisible keypoints: average over the visible set V* only", lambda: variant(blind=True)),
             ("divided by K instead of |V*| (the number of visible keypoints of each image)",
              lambda: variant(per_k=True)),
@@ -172,20 +177,22 @@ def _mask_variant(basis, alpha, R, t, masks, K, camera, radius, *, no_mean=False
 
 
 def check_mask_loss(fn) -> str:
-    """``mask_loss(basis_sphere (S, 3, D+1), alpha (B, D), R, t, masks, K, camera_model[, radius])``
+    """``mask_loss(basis_sphere (S, 3, D+1), alpha (B, D), R, t, masks, K, camera_model, radius=2)``
     -> (), Eq. (9) relaxed by ``1 - relaxed_mask(masks, radius)``.
 
-    Inputs from ``_mask_inputs``. Cases: orthographic with radius 2 (the library default) and 0
-    (when the function takes ``radius``); perspective with some points behind the camera (they
-    count as outside). Tolerance relative 1e-6.
+    Inputs from ``_mask_inputs``. Cases (the function must take ``radius``): orthographic with
+    radius not passed (the default, 2) and 0; perspective with some points behind the camera
+    (they count as outside), radius 2 passed. Tolerance relative 1e-6.
     """
+    require_parameters(fn, ("radius",), "mask_loss(basis_sphere, alpha, R, t, masks, K, camera_model, radius=2)")
     g = torch.Generator().manual_seed(41)
-    cases = [("orthographic", "orthographic", 2), ("perspective, points behind the camera", "perspective", 2)]
-    if accepts(fn, "radius"):
-        cases.insert(1, ("orthographic, radius 0", "orthographic", 0))
-    for case, camera, radius in cases:
+    cases = [("orthographic, radius not passed (default 2)", "orthographic", None),
+             ("orthographic, radius 0", "orthographic", 0),
+             ("perspective, points behind the camera, radius 2", "perspective", 2)]
+    for case, camera, passed in cases:
         basis, alpha, R, t, masks, K = _mask_inputs(g, camera)
-        kwargs = {"radius": radius} if accepts(fn, "radius") else {}
+        kwargs = {} if passed is None else {"radius": passed}
+        radius = 2 if passed is None else passed
         expected = losses.mask_loss(basis, alpha, R, t, masks, K, camera, radius)
         variant = lambda **mistake: _mask_variant(basis, alpha, R, t, masks, K, camera, radius, **mistake)
         mistakes = [
@@ -194,6 +201,8 @@ def check_mask_loss(fn) -> str:
              lambda: variant(inside=True)),
             ("the relaxation was ignored: sample 1 - relaxed_mask(masks, radius), not the mask itself",
              lambda: _mask_variant(basis, alpha, R, t, masks, K, camera, 0) if radius else None),
+            ("radius ignored: relax the mask over the radius passed in (here 0: the hard mask)",
+             lambda: _mask_variant(basis, alpha, R, t, masks, K, camera, 2) if radius != 2 else None),
             ("x and y swapped when reading the mask: pixels are (x, y) = (column, row)", lambda: variant(swap_xy=True)),
             ("points behind the camera (depth <= min_depth) have no projection: count them as outside "
              "(projected as they are, they land on the mask, mirrored through the camera centre)",
@@ -201,5 +210,4 @@ def check_mask_loss(fn) -> str:
         ]
         got = as_tensor(call(fn, case, basis, alpha, R, t, masks, K, camera, **kwargs), case, ())
         compare(got, expected, case, atol=1e-10, rtol=1e-6, what="L_mask", mistakes=mistakes)
-    return f"{len(cases)} cases: orthographic" + (" radius 2 and 0" if accepts(fn, "radius") else "") + \
-        ", perspective with points behind the camera"
+    return "3 cases: orthographic with radius 2 (default) and 0, perspective with points behind the camera"

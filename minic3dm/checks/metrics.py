@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from minic3dm import evaluate
-from minic3dm.checks._harness import accepts, call, compare
+from minic3dm.checks._harness import call, compare, require_parameters
 
 f64 = torch.float64
 
@@ -62,9 +62,10 @@ def check_d_depth(fn) -> str:
 
     The prediction is an affine transform of the truth plus noise inside the mask and
     garbage (1000) outside it. Cases: an 8 x 10 mask; a mask of 3 pixels; a negative scale
-    with ``flip=False`` and, when the function takes it, ``flip=True``; ``relative=True`` when
-    taken.
+    with ``flip=False`` and ``flip=True``; ``relative=True``, alone and with ``flip=True`` (the
+    function must take both arguments).
     """
+    require_parameters(fn, ("flip", "relative"), "d_depth(pred_depth, gt_depth, mask, flip=False, relative=False)")
     g = torch.Generator().manual_seed(41)
     H, W = 12, 16
     gt = 3 + torch.rand(H, W, generator=g, dtype=f64)
@@ -79,15 +80,20 @@ def check_d_depth(fn) -> str:
 
     cases = [("a 8 x 10 mask, pred = 2.5 gt - 7 + noise", predict(2.5, mask), mask, {}),
              ("a 3-pixel mask", predict(2.5, tiny), tiny, {}),
-             ("pred = -2 gt - 7 + noise, flip=False", predict(-2.0, mask), mask, {})]
-    if accepts(fn, "flip"):
-        cases.append(("pred = -2 gt - 7 + noise, flip=True", predict(-2.0, mask), mask, {"flip": True}))
-    if accepts(fn, "relative"):
-        cases.append(("relative=True", predict(2.5, mask), mask, {"relative": True}))
+             ("pred = -2 gt - 7 + noise, flip=False", predict(-2.0, mask), mask, {"flip": False}),
+             ("pred = -2 gt - 7 + noise, flip=True", predict(-2.0, mask), mask, {"flip": True}),
+             ("relative=True", predict(2.5, mask), mask, {"relative": True}),
+             ("pred = -2 gt - 7 + noise, flip=True, relative=True", predict(-2.0, mask), mask,
+              {"flip": True, "relative": True})]
     for case, pred, m, kwargs in cases:
         expected = torch.tensor(evaluate.d_depth(pred, gt, m, **kwargs), dtype=f64)
         p, q = pred[m], gt[m]
+        flip, relative = kwargs.get("flip", False), kwargs.get("relative", False)
         mistakes = [
+            ("flip=True ignored: keep the smaller error of the prediction and of its negative",
+             lambda: torch.tensor(evaluate.d_depth(pred, gt, m, relative=relative), dtype=f64) if flip else None),
+            ("relative=True ignored: divide the error by the ground truth's standard deviation in the mask",
+             lambda: torch.tensor(evaluate.d_depth(pred, gt, m, flip=flip), dtype=f64) if relative else None),
             ("no normalisation: match the prediction's mean and std to the ground truth's inside the mask first",
              lambda: (p - q).abs().mean()),
             ("statistics over the whole image: mean and std must be those of the mask pixels",
@@ -96,5 +102,4 @@ def check_d_depth(fn) -> str:
         ]
         compare(call(fn, case, pred, gt, m, **kwargs), expected, case, atol=1e-9, rtol=1e-6, what="d_depth",
                 mistakes=mistakes)
-    return f"{len(cases)} cases: large and 3-pixel masks, negative scale" + (
-        ", flip" if accepts(fn, "flip") else "") + (", relative" if accepts(fn, "relative") else "")
+    return f"{len(cases)} cases: large and 3-pixel masks, negative scale, flip, relative"

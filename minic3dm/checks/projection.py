@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from minic3dm import geometry, losses
-from minic3dm.checks._harness import CheckFailed, accepts, as_tensor, call, compare
+from minic3dm.checks._harness import CheckFailed, as_tensor, call, compare, require_parameters
 
 
 def _intrinsics(B: int, g: torch.Generator) -> torch.Tensor:
@@ -118,18 +118,19 @@ def check_orthographic_translation(fn) -> str:
 
 
 def check_perspective_translation(fn) -> str:
-    """``perspective_translation(X_rot, rays, weights[, damping])`` -> t (B, 3), Eq. (17).
+    """``perspective_translation(X_rot, rays, weights, damping=1e-6)`` -> t (B, 3), Eq. (17).
 
     Rays come from a known translation t* (depth 1.5 to 4), so the exact solution is t*;
-    invisible points get random rays. The comparison is with the library (damping 1e-6 when
-    the function takes ``damping``, else Eq. (17) exactly). Cases: 0/1 weights; fractional
-    weights; an object close to the camera; with ``damping``, one visible point per sample
-    (singular Eq. 17, the damped solution, in float64). Tolerance 2e-3 absolute on |t| ~ 4:
-    Eq. (17) is solved with a condition number up to ~100 in float32.
+    invisible points get random rays. The comparison is with the library. Cases (the function
+    must take ``damping``): 0/1 weights; fractional weights; an object close to the camera, all
+    three with the default damping; a strong damping of 0.3 (t shrinks visibly, so ignoring
+    ``damping`` shows); one visible point per sample (singular Eq. 17, the damped solution, in
+    float64). Tolerance 2e-3 absolute on |t| ~ 4: Eq. (17) is solved with a condition number up
+    to ~100 in float32.
     """
+    require_parameters(fn, ("damping",), "perspective_translation(X_rot, rays, weights, damping=1e-6)")
     g = torch.Generator().manual_seed(3)
     B, N = 3, 25
-    has_damping = accepts(fn, "damping")
     X_rot = 0.5 * torch.randn(B, N, 3, generator=g)
     cases = []
     for name, w, depth in (("0/1 visibility weights", _weights(B, N, g, False), 4.0),
@@ -139,24 +140,25 @@ def check_perspective_translation(fn) -> str:
         rays = F.normalize(X_rot + t_true[:, None], dim=-1)
         noise = F.normalize(torch.randn(B, N, 3, generator=g), dim=-1)
         cases.append((name, torch.where(w[..., None] > 0, rays, noise), w, {}))
-    if has_damping:
-        # Float64: the damped singular system has condition number ~1e6, too much for float32.
-        rays = F.normalize(X_rot + torch.tensor([0.0, 0.0, 3.0]), dim=-1).double()
-        cases.append(("one visible point per sample, damping=1e-6 (float64)", rays, torch.eye(N, dtype=torch.float64)[:B],
-                      {"damping": 1e-6}))
+    cases.append(("0/1 visibility weights, damping=0.3", cases[0][1], cases[0][2], {"damping": 0.3}))
+    # Float64: the damped singular system has condition number ~1e6, too much for float32.
+    rays = F.normalize(X_rot + torch.tensor([0.0, 0.0, 3.0]), dim=-1).double()
+    cases.append(("one visible point per sample, damping=1e-6 (float64)", rays, torch.eye(N, dtype=torch.float64)[:B],
+                  {"damping": 1e-6}))
     for case, rays, w, kwargs in cases:
-        damping = kwargs.get("damping", 1e-6 if has_damping else 0.0)
+        damping = kwargs.get("damping", 1e-6)
         X_rot = X_rot.to(rays.dtype)
         expected = geometry.perspective_translation(X_rot, rays, w, damping=damping)
         mistakes = [
             ("wrong sign: the right-hand side is sum_k w_k (Gamma_k - I) X_k", lambda: -expected),
             ("forgot the visibility weights w_k in both sums",
              lambda: geometry.perspective_translation(X_rot, rays, torch.ones_like(w), damping=damping)),
+            ("damping ignored: lambda = damping * sum_k w_k belongs on the diagonal of the 3 x 3 matrix",
+             lambda: geometry.perspective_translation(X_rot, rays, w, damping=0.0) if damping > 1e-3 else None),
         ]
         got = call(fn, case, X_rot, rays, w, **kwargs)
         compare(got, expected, case, atol=2e-3, rtol=1e-4, what="t", mistakes=mistakes)
-    return f"{len(cases)} cases: 0/1 and fractional weights, object near the camera" + (
-        ", one visible point" if has_damping else "")
+    return f"{len(cases)} cases: 0/1 and fractional weights, object near the camera, damping 0.3, one visible point"
 
 
 def _blob_masks(B: int, H: int, W: int, g: torch.Generator) -> torch.Tensor:
@@ -182,14 +184,15 @@ def _loss_and_t(got, case: str):
 
 
 def check_reprojection_loss(fn) -> str:
-    """``reprojection_loss(X, R, masks, K[, eps])`` -> ProjectionLoss(loss (), t (B, 3)), Eq. (5).
+    """``reprojection_loss(X, R, masks, K, eps=1.0)`` -> ProjectionLoss(loss (), t (B, 3)), Eq. (5).
 
     A 12 x 16 image with an 6 x 8 point map (map pixel centres are in input pixels), three
     samples, the last with a mask of only 2 map pixels; points are a noisy rigid pose of X, so
-    residuals range from sub-pixel to several pixels. Cases: eps = 1 (library default), 0.05
-    (linear regime) and 100 (quadratic regime) when the function takes ``eps``. Both loss and t
-    are compared (the half-pixel convention only moves t). Relative tolerance 1e-4.
+    residuals range from sub-pixel to several pixels. Cases (the function must take ``eps``): eps
+    not passed (the default, 1), 0.05 (linear regime) and 100 (quadratic regime). Both loss and
+    t are compared (the half-pixel convention only moves t). Relative tolerance 1e-4.
     """
+    require_parameters(fn, ("eps",), "reprojection_loss(X, R, masks, K, eps=1.0)")
     g = torch.Generator().manual_seed(4)
     B, H, W, Hp, Wp = 3, 12, 16, 6, 8
     K = _intrinsics(B, g) * torch.tensor([0.1, 0.1, 1.0])[None, :, None]  # ~5 px per unit
@@ -197,14 +200,16 @@ def check_reprojection_loss(fn) -> str:
     X = torch.randn(B, 3, Hp, Wp, generator=g)
     R = geometry.random_rotations(B, g)
     masks = _blob_masks(B, H, W, g)
-    eps_values = (1.0, 0.05, 100.0) if accepts(fn, "eps") else (None,)
+    eps_values = (None, 0.05, 100.0)
     for eps in eps_values:
         kwargs = {} if eps is None else {"eps": eps}
-        case = f"X (3, 3, 6, 8) on a 12 x 16 image, eps={eps if eps is not None else 'default'}"
+        case = f"X (3, 3, 6, 8) on a 12 x 16 image, eps={eps if eps is not None else 'not passed (default 1)'}"
         lib = losses.reprojection_loss(X, R, masks, K, **kwargs)
         loss, t = _loss_and_t(call(fn, case, X, R, masks, K, **kwargs), case)
         e = 1.0 if eps is None else eps
         mistakes = [
+            ("eps ignored: the penalty is |.|_eps with the eps passed in",
+             lambda: losses.reprojection_loss(X, R, masks, K).loss if eps is not None else None),
             ("forgot the mask: average over the mask pixels only, and solve t from them",
              lambda: losses.reprojection_loss(X, R, torch.ones_like(masks), K, **kwargs).loss),
             ("squared error instead of the pseudo-Huber penalty |.|_eps",
@@ -223,7 +228,7 @@ def check_reprojection_loss(fn) -> str:
             ]
             compare(as_tensor(t, case, (B, 3), "t"), lib.t, case, atol=1e-4, rtol=1e-4, what="t",
                     mistakes=mistakes)
-    return f"{len(eps_values)} cases: eps in {list(eps_values)}, a 2-pixel mask, loss and t"
+    return "3 cases: eps default, 0.05 and 100, a 2-pixel mask, loss and t"
 
 
 def _squared_repro(X, R, masks, K, huber_unit=None):
@@ -260,14 +265,15 @@ def _ray_variant(X, R, masks, K, eps, *, use_mask=True, squared=False, along=Fal
 
 
 def check_ray_projection_loss(fn) -> str:
-    """``ray_projection_loss(X, R, masks, K[, eps])`` -> ProjectionLoss(loss (), t (B, 3)), App. C Eq. (16).
+    """``ray_projection_loss(X, R, masks, K, eps=0.05)`` -> ProjectionLoss(loss (), t (B, 3)), App. C Eq. (16).
 
     A 12 x 16 image with a 6 x 8 point map, three samples (the last with a mask of 2 map
     pixels), a perspective camera 10-20 px per unit at depth 1, and points at depth 3-5 that lie
-    0.01-0.3 units off their pixels' rays (so residuals span both regimes of eps = 0.05). Cases: eps = 0.05
-    (library default), 1 and 1e-3 when the function takes ``eps``. Loss and t are compared with
-    relative tolerance 1e-3 (float32 through a 3 x 3 solve per image).
+    0.01-0.3 units off their pixels' rays (so residuals span both regimes of eps = 0.05). Cases (the
+    function must take ``eps``): eps not passed (the default, 0.05), 1 and 1e-3. Loss and t are
+    compared with relative tolerance 1e-3 (float32 through a 3 x 3 solve per image).
     """
+    require_parameters(fn, ("eps",), "ray_projection_loss(X, R, masks, K, eps=0.05)")
     g = torch.Generator().manual_seed(5)
     B, H, W, Hp, Wp = 3, 12, 16, 6, 8
     K = _intrinsics(B, g) * torch.tensor([0.25, 0.25, 1.0])[None, :, None]  # 10-20 px per unit at depth 1
@@ -280,15 +286,17 @@ def check_ray_projection_loss(fn) -> str:
     off = torch.randn(B, Hp * Wp, 3, generator=g) * torch.logspace(-2, -0.5, Hp * Wp)[None, :, None]
     t_true = torch.tensor([0.3, -0.2, 0.5])
     X = ((rays * depth / rays[..., 2:] + off - t_true) @ R).transpose(1, 2).reshape(B, 3, Hp, Wp)
-    eps_values = (0.05, 1.0, 1e-3) if accepts(fn, "eps") else (None,)
+    eps_values = (None, 1.0, 1e-3)
     for eps in eps_values:
         kwargs = {} if eps is None else {"eps": eps}
         e = 0.05 if eps is None else eps
-        case = f"X (3, 3, 6, 8) on a 12 x 16 image, perspective, eps={eps if eps is not None else 'default'}"
+        case = f"X (3, 3, 6, 8) on a 12 x 16 image, perspective, eps={eps if eps is not None else 'not passed (default 0.05)'}"
         lib = losses.ray_projection_loss(X, R, masks, K, **kwargs)
         loss, t = _loss_and_t(call(fn, case, X, R, masks, K, **kwargs), case)
         variant = lambda **mistake: _ray_variant(X, R, masks, K, e, **mistake)
         mistakes = [
+            ("eps ignored: the penalty is |.|_eps with the eps passed in",
+             lambda: losses.ray_projection_loss(X, R, masks, K).loss if eps is not None else None),
             ("forgot the mask: average over the mask pixels only, and solve t from them",
              lambda: variant(use_mask=False)[0]),
             ("squared distance instead of the pseudo-Huber penalty |.|_eps", lambda: variant(squared=True)[0]),
@@ -308,7 +316,7 @@ def check_ray_projection_loss(fn) -> str:
                         ("pixel centres without the half-pixel offset", lambda: variant(half_pixel=False)[1])]
             compare(as_tensor(t, case, (B, 3), "t"), lib.t, case, atol=1e-4, rtol=1e-3, what="t",
                     mistakes=mistakes)
-    return f"{len(eps_values)} cases: eps in {list(eps_values)}, a 2-pixel mask, loss and t"
+    return "3 cases: eps default, 1 and 1e-3, a 2-pixel mask, loss and t"
 
 
 def _ray_untranslated(X, R, masks, K, eps):

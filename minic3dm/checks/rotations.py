@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from minic3dm import geometry
-from minic3dm.checks._harness import CheckFailed, accepts, call, compare
+from minic3dm.checks._harness import CheckFailed, call, compare, require_parameters
 from minic3dm.nets import deform
 
 f64 = torch.float64
@@ -25,17 +25,17 @@ def check_pseudo_huber(fn) -> str:
     """``pseudo_huber(z, eps[, dim])``: ``eps (sqrt(1 + (|z|/eps)^2) - 1)`` per vector.
 
     Cases: random z with eps = 1; eps = 0.01 (linear regime) and 100 (quadratic); near-zero
-    z (1e-7) with eps = 1e-3; ``dim=1`` on (2, 4, 5) when the function takes ``dim``; and a
+    z (1e-7) with eps = 1e-3; ``dim=1`` on (2, 4, 5) (the function must take ``dim``); and a
     finite gradient at z = 0 (the loss is trained through). Float64, rtol 1e-6, atol 1e-15.
     """
+    require_parameters(fn, ("dim",), "pseudo_huber(z, eps, dim=-1)")
     g = torch.Generator().manual_seed(20)
     z = torch.randn(6, 3, generator=g, dtype=f64)
     cases = [("random z (6, 3), eps=1", z, 1.0, {}),
              ("random z (6, 3), eps=0.01", z, 0.01, {}),
              ("random z (6, 3), eps=100", 3 * z, 100.0, {}),
-             ("near-zero z (|z| ~ 1e-7), eps=1e-3", 1e-7 * z, 1e-3, {})]
-    if accepts(fn, "dim"):
-        cases.append(("z (2, 4, 5) with dim=1, eps=0.5", torch.randn(2, 4, 5, generator=g, dtype=f64), 0.5, {"dim": 1}))
+             ("near-zero z (|z| ~ 1e-7), eps=1e-3", 1e-7 * z, 1e-3, {}),
+             ("z (2, 4, 5) with dim=1, eps=0.5", torch.randn(2, 4, 5, generator=g, dtype=f64), 0.5, {"dim": 1})]
     for case, zz, eps, kwargs in cases:
         d = kwargs.get("dim", -1)
         expected = geometry.pseudo_huber(zz, eps, **kwargs)
@@ -58,8 +58,7 @@ def check_pseudo_huber(fn) -> str:
         if not torch.isfinite(grad).all():
             raise CheckFailed("on z = 0: the gradient is NaN or inf (expected 0). Likely cause: sqrt of the squared norm "
                               "(or a division by |z|); use |z|^2 = (z * z).sum(dim) directly")
-    return f"{len(cases) + 1} cases: eps 1e-3 to 100, near-zero z, gradient at 0" + (
-        ", dim=1" if accepts(fn, "dim") else "")
+    return f"{len(cases) + 1} cases: eps 1e-3 to 100, near-zero z, dim=1, gradient at 0"
 
 
 def check_rotation_6d_to_matrix(fn) -> str:
