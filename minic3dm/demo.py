@@ -172,6 +172,19 @@ def teacher_config(steps: int | None) -> C3DPOConfig | None:
     return None if steps is None else C3DPOConfig(n_steps=steps, n_refine_steps=steps)
 
 
+def train_config(args, recipe: recipes.Recipe, train: list[dict], teacher) -> TrainConfig:
+    """The demo's ``TrainConfig``: ``recipe.train_config`` for the recipe's ``demo_steps`` (or
+    ``--steps``), with the options' time limit, seed, device and batch size, the batch capped at
+    the number of images it is drawn from (the fresh pool, else the training set)."""
+    pool = recipe.fresh_pool or len(train)
+    batch_size = min(args.batch_size, pool)
+    if batch_size < args.batch_size:
+        drawn_from = "the fresh pool's size" if recipe.fresh_pool else "the number of training images"
+        print(f"batch size {args.batch_size} capped at {batch_size}, {drawn_from}", flush=True)
+    return recipe.train_config(train[0], teacher, max_steps=args.steps or recipe.demo_steps, max_minutes=args.minutes,
+                               seed=args.seed, batch_size=batch_size, device=args.device, progress=True)
+
+
 def kappa_bank(model, train, seed: int) -> torch.Tensor:
     """(FULL_SHAPE_POINTS, 3) embeddings from the first ``BANK_IMAGES`` training images."""
     device = next(model.parameters()).device
@@ -276,14 +289,7 @@ def main(argv=None) -> dict:
     print(f"data: {len(train)} training and {len(test)} held-out images, {train[0]['camera']} camera; "
           f"recipe {recipe.name or 'OWN_DATA'} (minic3dm.recipes)", flush=True)
     teacher = recipe.fit_teacher(train, args.seed, args.n_basis, teacher_config(args.teacher_steps), progress=True)
-    pool = recipe.fresh_pool or len(train)
-    batch_size = min(args.batch_size, pool)
-    if batch_size < args.batch_size:
-        drawn_from = "the fresh pool's size" if recipe.fresh_pool else "the number of training images"
-        print(f"batch size {args.batch_size} capped at {batch_size}, {drawn_from}", flush=True)
-    config = recipe.train_config(train[0], teacher, max_steps=args.steps or recipe.demo_steps,
-                                 max_minutes=args.minutes, seed=args.seed,
-                                 batch_size=batch_size, device=args.device, progress=True)
+    config = train_config(args, recipe, train, teacher)
     model = train_c3dm(train, teacher, config, fresh_source=recipe.fresh_source(args.image_size))
     rows, outputs = protocol.evaluate(model, protocol.HeldOut(train, test, teacher, category, held_out))
     transfer = texture_learned(rows)

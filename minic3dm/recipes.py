@@ -119,8 +119,15 @@ class Recipe:
             progress: show tqdm bars.
         """
         teacher = fit_teacher(samples, self.n_basis if n_basis is None else n_basis, seed, config, progress)
-        lifting = dataclasses.replace(teacher.config, n_refine_steps=self.predict_refine_steps)
-        return dataclasses.replace(teacher, config=lifting)
+        return self.lifting(teacher)
+
+    def lifting(self, teacher: C3DPOResult) -> C3DPOResult:
+        """``teacher`` set to lift new images (``teacher.predict``: fresh pools, held-out
+        baselines) with the recipe's ``predict_refine_steps`` refinement steps; its fitted
+        fields are unchanged. ``fit_teacher`` returns its fit so; a teacher loaded from a file
+        goes through here too."""
+        return dataclasses.replace(teacher, config=dataclasses.replace(teacher.config,
+                                                                       n_refine_steps=self.predict_refine_steps))
 
     def train_config(self, sample: dict, teacher, **changes) -> TrainConfig:
         """The ``TrainConfig`` of the recipe for data like ``sample`` under ``teacher``.

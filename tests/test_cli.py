@@ -2,6 +2,7 @@
 folder and continues it exactly (after Ctrl-C too), ``python -m minic3dm.evaluate`` scores it,
 ``python -m minic3dm.reconstruct`` writes depth, canonical maps and point clouds of new images;
 bad options and files stop with argparse errors (exit status 2) that name the problem."""
+import dataclasses
 import json
 import math
 import os
@@ -11,6 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -287,3 +289,32 @@ def test_reconstruct_refuses_mismatched_folders(case, message, run, tmp_path, ca
     assert exit_info.value.code == 2
     assert message.format(images=images, masks=masks, run=run) in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("category, options", [
+    ("car", []),
+    ("face", ["--seed", "3", "--batch-size", "6", "--n-train", "300", "--image-size", "32", "--n-basis", "4"]),
+])
+def test_the_command_and_the_demo_train_with_the_same_recipe_and_config(category, options, tmp_path):
+    """One source for a category's training: at the same options ``python -m minic3dm.train`` and
+    ``python -m minic3dm.demo`` build the same ``Recipe`` (hence teacher D, fresh pools and their
+    renderer) and the same ``TrainConfig``, but for the command's checkpointing."""
+    from minic3dm import demo
+
+    common = ["--category", category, "--steps", "700", *options]
+    cli_args = train_cli.parse_args(common + ["--out", str(tmp_path / "run")])
+    demo_args = demo.parse_args(common + ["--out", str(tmp_path / "demo")])
+    recipe = runs.run_recipe(cli_args.settings)
+    demo_recipe = recipes.get(category)
+    assert recipe == dataclasses.replace(demo_recipe, n_basis=demo_args.n_basis or demo_recipe.n_basis,
+                                         n_train=demo_args.n_train, image_size=demo_args.image_size)
+    if not options:
+        assert recipe == demo_recipe  # the defaults of a run are the category's recipe
+    sample = make_dataset(category, 1, seed=0, image_size=demo_args.image_size, progress=False)[0]
+    teacher = SimpleNamespace(basis=torch.zeros(recipe.n_basis + 1, sample["keypoints"].shape[0], 3))
+    train = [sample] * demo_args.n_train
+    cli_config = train_cli.train_config(cli_args, recipe, sample, teacher, cli_args.device)
+    demo_config = demo.train_config(demo_args, demo_recipe, train, teacher)
+    assert cli_config.checkpoint_path == str(tmp_path / "run" / runs.CHECKPOINT)
+    assert dataclasses.replace(cli_config, checkpoint_path=None, checkpoint_every=demo_config.checkpoint_every) \
+        == demo_config

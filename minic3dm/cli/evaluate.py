@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     try:
         test = None if args.data is None else load_user_dataset(args.data).samples
         model, step = runs.load_model(args.run, args.device)
-        teacher = runs.load_teacher(args.run / runs.TEACHER)
+        teacher = runs.run_recipe(settings).lifting(runs.load_teacher(args.run / runs.TEACHER))  # lifts as the demo's
         train, category = runs.training_data(settings)
         if test is None:
             test, source = runs.held_out_data(settings, args.n_test), f"{args.run}'s held-out images"

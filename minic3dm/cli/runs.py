@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from minic3dm import recipes
 from minic3dm.evaluate import protocol
 from minic3dm.checkpoint import CheckpointError, load_checkpoint, read_torch_file
 from minic3dm.io import replace_atomically, write_text
@@ -75,6 +76,30 @@ def setting_differences(recorded: dict, current: dict) -> list[str]:
     """``["seed: 0 in the run, 1 now", ...]`` for the settings that differ."""
     return [f"{key}: {recorded[key]!r} in the run, {current[key]!r} now" for key in SETTINGS
             if recorded[key] != current[key]]
+
+
+def data_recipe(category: str | None) -> recipes.Recipe:
+    """The recipe of a run's data, which gives a new run's teacher D, training-set size, image size
+    and fresh pools: a synthetic category's own (``minic3dm.recipes``); for a category without
+    one, the library defaults (``recipes.OWN_DATA``) with the ``Recipe`` defaults' fresh pools
+    and image size; ``OWN_DATA`` for a folder (None)."""
+    if category is None:
+        return recipes.OWN_DATA
+    return recipes.RECIPES.get(category) or dataclasses.replace(
+        recipes.OWN_DATA, name=category, fresh_pool=recipes.Recipe.fresh_pool, image_size=recipes.Recipe.image_size)
+
+
+def run_recipe(settings: dict) -> recipes.Recipe:
+    """The ``Recipe`` a run trains with: the loss weights, features, networks and lifting steps
+    of ``settings["recipe"]`` (``"default"``: ``recipes.OWN_DATA``), with the run's data
+    settings: the category its fresh pools are rendered from, the teacher's D (``n_basis``, or
+    the data's recipe's), the fresh pools, the image size and the training-set size. With the
+    default settings of a category that has a recipe it is that recipe."""
+    chosen = recipes.RECIPES.get(settings["recipe"], recipes.OWN_DATA)
+    D = data_recipe(settings["category"]).n_basis if settings["n_basis"] is None else settings["n_basis"]
+    return dataclasses.replace(chosen, name=settings["category"], n_basis=D, fresh_pool=settings["fresh_pool"],
+                               fresh_every=settings["fresh_every"], n_train=settings["n_train"],
+                               image_size=settings["image_size"] if settings["category"] is not None else None)
 
 
 def require_run(folder: Path) -> dict:

@@ -11,14 +11,19 @@ What one command does (the files: ``minic3dm.cli.runs``):
    continues the run; a command with other settings for a folder that holds a run is refused
    (naming what differs); ``--resume`` continues the run with its recorded settings (and its
    last limits unless ``--steps`` / ``--minutes`` are given).
-2. Data: ``--category`` renders ``--n-train`` images at ``--image-size``; ``--data DIR`` loads your
+2. The recipe (``runs.run_recipe``): the loss weights, features, networks and lifting steps of
+   ``--recipe`` (default: the category's; ``default``, the library defaults ``recipes.OWN_DATA``,
+   for your own data), with the data's settings: the teacher's D, the training-set size, the
+   image size and the fresh pools (each from the category's recipe unless an option gives it).
+   The demo trains through the same ``Recipe`` methods, so that one command and the demo at the
+   same options train alike.
+3. Data: ``--category`` renders ``--n-train`` images at ``--image-size``; ``--data DIR`` loads your
    folder (``minic3dm.userdata``) and holds out ``evaluate.protocol.PROTOCOL.test_fraction`` of its instances for
-   ``python -m minic3dm.evaluate``. Synthetic categories also train on fresh samples, rendered
-   every ``--fresh-every`` steps (``--fresh-pool 0``: the fixed set).
-3. Teacher: C3DPO on the training keypoints (``minic3dm.teacher.fit_teacher``), saved in
+   ``python -m minic3dm.evaluate``. Synthetic categories also train on fresh samples
+   (``recipe.fresh_source``), rendered every ``--fresh-every`` steps (``--fresh-pool 0``: the fixed set).
+4. Teacher: C3DPO on the training keypoints (``recipe.fit_teacher``), saved in
    ``RUN/teacher.pt``, or loaded from there.
-4. C3DM: ``train_c3dm`` with the recipe's settings (``--recipe``; default: the category's, the
-   library defaults for your own data; ``_training_setup``), checkpointing to
+5. C3DM: ``train_c3dm`` with ``recipe.train_config`` (``train_config``), checkpointing to
    ``RUN/checkpoint.pt`` every ``--checkpoint-every`` steps and at the end; ``--steps`` counts
    all steps of the run, ``--minutes`` this command's training time. Ctrl-C (or SIGTERM) stops
    after the current step and writes the checkpoint (exit status 130); a second Ctrl-C aborts.
@@ -31,7 +36,6 @@ files. ``RUN`` must then be on a file system that every machine sees.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import signal
 import sys
@@ -45,67 +49,23 @@ from minic3dm.checkpoint import CheckpointError, load_checkpoint
 from minic3dm.cli import runs
 from minic3dm.demo import _output_problem, _positive, teacher_config
 from minic3dm.distributed import Parallel
-from minic3dm.pools import synthetic_source
-from minic3dm.teacher import fit_teacher
 from minic3dm.train import TrainConfig, train_c3dm
 from minic3dm.userdata import UserDataError
 from minic3dm.validation import check_device
 
 RECIPES = ("default", *recipes.RECIPES)
-DEFAULTS = {"seed": 0, "batch_size": TrainConfig.batch_size, "n_train": 2000, "image_size": 64, "n_basis": None,
-            "teacher_steps": None}
-"""Settings of a new run that no option gave (besides the data, the recipe and the fresh pools)."""
+DEFAULTS = {"seed": 0, "batch_size": TrainConfig.batch_size, "n_basis": None, "teacher_steps": None}
+"""Settings of a new run that no option gave, besides those of the data's recipe (``runs.data_recipe``:
+the training-set size, the image size, the fresh pools) and the recipe's name."""
 STOPPED = 130  # exit status of a run stopped by Ctrl-C or SIGTERM (128 + SIGINT, the shell's convention)
 
 
-# ----------------------------------------------------------------------------- the recipe
-
-
-def _recipe(name: str | None) -> recipes.Recipe:
-    """The ``minic3dm.recipes`` recipe of ``name``; ``"default"`` (or a category without one):
-    ``recipes.OWN_DATA``, the library defaults."""
-    return recipes.RECIPES.get(name, recipes.OWN_DATA)
-
-
-def _run_defaults(category: str | None) -> dict:
-    """Fresh-pool settings of a new run: the category's recipe (a synthetic category without one:
-    the ``Recipe`` defaults), none for a folder."""
-    if category is None:
-        return {"fresh_pool": 0, "fresh_every": recipes.OWN_DATA.fresh_every}
-    recipe = recipes.RECIPES.get(category)
-    return {"fresh_pool": recipe.fresh_pool if recipe else recipes.Recipe.fresh_pool,
-            "fresh_every": recipe.fresh_every if recipe else recipes.Recipe.fresh_every}
-
-
-def _weights(recipe: str):
-    """The loss weights of ``recipe``: a category of ``minic3dm.recipes`` or ``"default"``."""
-    return _recipe(recipe).weights
-
-
-def _training_setup(recipe: str, sample: dict, teacher) -> tuple[dict, object]:
-    """The ``TrainConfig`` fields of ``recipe`` and the teacher that lifts fresh pools.
-
-    Args:
-        recipe: a category of ``minic3dm.recipes`` or ``"default"`` (``recipes.OWN_DATA``).
-        sample: a training sample; teacher: the fitted teacher.
-
-    Returns:
-        (``{"weights", "features", "model"}``, the teacher with ``predict`` refining for the
-        recipe's ``predict_refine_steps``, the fit keeping its own).
-    """
-    chosen = _recipe(recipe)
-    config = chosen.train_config(sample, teacher)
-    fields = {"weights": config.weights, "features": config.features, "model": config.model}
-    lifting = dataclasses.replace(teacher, config=dataclasses.replace(teacher.config,
-                                                                      n_refine_steps=chosen.predict_refine_steps))
-    return fields, lifting
-
-
-def _teacher_size(category, n_basis: int | None) -> int | None:
-    """The teacher's D: ``--n-basis``, else the category's recipe's, else C3DPO's default."""
-    if n_basis is not None or category is None:
-        return n_basis
-    return _recipe(category.name).n_basis if category.name in recipes.RECIPES else None
+def _new_run_defaults(category: str | None) -> dict:
+    """The settings of a new run that no option gave: ``DEFAULTS``, the data's recipe's sizes and
+    fresh pools, and the recipe (the category's, else ``"default"``)."""
+    data = runs.data_recipe(category)
+    return {**DEFAULTS, "n_train": data.n_train, "image_size": data.image_size, "fresh_pool": data.fresh_pool,
+            "fresh_every": data.fresh_every, "recipe": category if category in recipes.RECIPES else "default"}
 
 
 # ----------------------------------------------------------------------------- options
@@ -131,15 +91,16 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, help=f"seed of the data, teacher and training (default {DEFAULTS['seed']})")
     parser.add_argument("--batch-size", type=_positive(int),
                         help=f"images per batch, of all processes together (default {DEFAULTS['batch_size']})")
-    parser.add_argument("--n-train", type=_positive(int), help=f"rendered training images (default {DEFAULTS['n_train']})")
+    parser.add_argument("--n-train", type=_positive(int), help=f"rendered training images (default: the recipe's, {recipes.Recipe.n_train})")
     parser.add_argument("--image-size", type=_positive(int),
-                        help=f"rendered image side, a multiple of 16 (default {DEFAULTS['image_size']})")
+                        help=f"rendered image side, a multiple of 16 (default: the recipe's, {recipes.Recipe.image_size})")
     parser.add_argument("--n-basis", type=_positive(int), help="teacher basis size D (default: the category's)")
     parser.add_argument("--teacher-steps", type=_positive(int),
                         help="C3DPO steps of each stage (default: C3DPOConfig's)")
     parser.add_argument("--fresh-pool", type=int,
-                        help="samples rendered per fresh pool (default 200 for a --category; 0: the fixed set)")
-    parser.add_argument("--fresh-every", type=_positive(int), help="steps between fresh pools (default 40)")
+                        help=f"samples rendered per fresh pool (default: the recipe's, {recipes.Recipe.fresh_pool} for a --category; "
+                             f"0: the fixed set)")
+    parser.add_argument("--fresh-every", type=_positive(int), help=f"steps between fresh pools (default: the recipe's, {recipes.Recipe.fresh_every})")
     parser.add_argument("--checkpoint-every", type=_positive(int), default=100, help="steps between checkpoints")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     return parser
@@ -169,8 +130,7 @@ def _settings(args, parser) -> tuple[dict, dict]:
         parser.error("one of the arguments --category --data is required (or --resume)")
     if args.steps is None and args.minutes is None:
         parser.error("one of the arguments --steps --minutes is required (or --resume)")
-    settings = {**DEFAULTS, **_run_defaults(given["category"]), "recipe": given["category"]
-                if given["category"] in recipes.RECIPES else "default"}
+    settings = _new_run_defaults(given["category"])
     settings.update({key: value for key, value in given.items() if value is not None})
     settings = {key: settings.get(key) for key in runs.SETTINGS}
     if recorded is not None and runs.setting_differences(recorded["settings"], settings):
@@ -202,10 +162,10 @@ def _check_settings(settings: dict, parser, world_size: int) -> None:
                      f"{settings['fresh_pool']}")
 
 
-def _check_data(settings: dict, train: list[dict], parser, world_size: int) -> None:
-    """The checks that need the training data and the recipe's loss weights."""
+def _check_data(settings: dict, train: list[dict], recipe: recipes.Recipe, parser, world_size: int) -> None:
+    """The checks that need the training data and the run's recipe."""
     B, share = settings["batch_size"], settings["batch_size"] // world_size
-    if _weights(settings["recipe"]).w_percep and share < 2:
+    if recipe.weights.w_percep and share < 2:
         parser.error(f"argument --batch-size: each of the {world_size} processes gets {share} image(s) of a batch "
                      f"of {B}, and the min-k perceptual loss compares the images of a process: give at least "
                      f"{2 * world_size}")
@@ -260,14 +220,14 @@ def _stop_on_signals(parallel: Parallel):
             signal.signal(s, handler)
 
 
-def _teacher(args, parallel: Parallel, train: list[dict], category):
-    """The run's teacher: loaded from ``RUN/teacher.pt``, or fitted by rank 0 and saved there."""
+def _teacher(args, parallel: Parallel, train: list[dict], recipe: recipes.Recipe):
+    """The run's teacher (``recipe.fit_teacher``): loaded from ``RUN/teacher.pt``, or fitted by
+    rank 0 and saved there; set to lift fresh pools as the recipe says (``recipe.lifting``)."""
     path, settings = args.out / runs.TEACHER, args.settings
     if parallel.writer and not path.exists():
-        D = _teacher_size(category, settings["n_basis"])
-        print(f"teacher: C3DPO on {len(train)} images (D = {D or 'C3DPOConfig default'})", flush=True)
-        runs.save_teacher(path, fit_teacher(train, D, settings["seed"], teacher_config(settings["teacher_steps"]),
-                                            progress=True))
+        print(f"teacher: C3DPO on {len(train)} images (D = {recipe.n_basis})", flush=True)
+        runs.save_teacher(path, recipe.fit_teacher(train, settings["seed"], config=teacher_config(settings["teacher_steps"]),
+                                                   progress=True))
     parallel.wait_for_rank_0()
     if not path.exists():
         raise runs.RunError(f"{path}: rank 0 wrote the teacher there, but this process does not see it; the run "
@@ -277,28 +237,32 @@ def _teacher(args, parallel: Parallel, train: list[dict], category):
     if fitted_on != (len(train), train[0]["keypoints"].shape[0]):
         raise runs.RunError(f"{path} was fitted on {fitted_on[0]} images of {fitted_on[1]} keypoints, the run trains "
                             f"on {len(train)} of {train[0]['keypoints'].shape[0]}: delete it to fit the teacher anew")
-    return teacher
+    return recipe.lifting(teacher)
+
+
+def train_config(args, recipe: recipes.Recipe, sample: dict, teacher, device: str) -> TrainConfig:
+    """The run's ``TrainConfig``: ``recipe.train_config`` with this command's limits, the run's
+    seed and batch size, the device, checkpointing into ``RUN`` and the progress bar."""
+    settings = args.settings
+    return recipe.train_config(sample, teacher, max_steps=args.limits["steps"], max_minutes=args.limits["minutes"],
+                               seed=settings["seed"], batch_size=settings["batch_size"], device=device,
+                               checkpoint_path=str(args.out / runs.CHECKPOINT), checkpoint_every=args.checkpoint_every,
+                               progress=not args.no_progress)
 
 
 def _train(args, parallel: Parallel) -> int:
     settings, out, say = args.settings, args.out, (print if parallel.writer else lambda *a, **k: None)
     try:
-        train, category = runs.training_data(settings, progress=parallel.writer and not args.no_progress)
+        train, _ = runs.training_data(settings, progress=parallel.writer and not args.no_progress)
     except UserDataError as error:
         args.parser.error(f"argument --data: {error}")
-    _check_data(settings, train, args.parser, parallel.world_size)
+    recipe = runs.run_recipe(settings)
+    _check_data(settings, train, recipe, args.parser, parallel.world_size)
     if parallel.writer:
         out.mkdir(parents=True, exist_ok=True)
         runs.write_run(out, settings, args.limits)
-    teacher = _teacher(args, parallel, train, category)
-    fields, lifting = _training_setup(settings["recipe"], train[0], teacher)
-    config = TrainConfig(max_steps=args.limits["steps"], max_minutes=args.limits["minutes"], seed=settings["seed"],
-                         batch_size=settings["batch_size"], fresh_pool=settings["fresh_pool"],
-                         fresh_every=settings["fresh_every"], device=str(parallel.device),
-                         checkpoint_path=str(out / runs.CHECKPOINT), checkpoint_every=args.checkpoint_every,
-                         progress=not args.no_progress, **fields)
-    fresh = settings["fresh_pool"] > 0
-    source = synthetic_source(category, image_size=settings["image_size"]) if fresh else None
+    teacher = _teacher(args, parallel, train, recipe)
+    config = train_config(args, recipe, train[0], teacher, str(parallel.device))
     start = load_checkpoint(out / runs.CHECKPOINT)["step"] if (out / runs.CHECKPOINT).exists() else 0
     processes = f" on {parallel.world_size} processes" if parallel.world_size > 1 else ""
     say(f"C3DM: recipe {settings['recipe']!r}, {'resuming from step ' + str(start) if start else 'from scratch'}"
@@ -308,7 +272,7 @@ def _train(args, parallel: Parallel) -> int:
         return 0
     begin = time.monotonic()
     with _stop_on_signals(parallel):
-        model = train_c3dm(train, lifting if fresh else teacher, config, fresh_source=source, parallel=parallel)
+        model = train_c3dm(train, teacher, config, fresh_source=recipe.fresh_source(), parallel=parallel)
     seconds, steps = time.monotonic() - begin, len(model.history) - start
     if parallel.writer:
         runs.write_history(out / runs.HISTORY, model.history)
