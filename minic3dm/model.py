@@ -40,7 +40,7 @@ from minic3dm.io import replace_atomically, short_reason
 from minic3dm.losses.maps import check_masks, flatten_map
 from minic3dm.losses.reprojection import solve_translation
 from minic3dm.nets import BasisMLP, Backbone, CanonicalMapHead, GlobalHeads, TextureMLP, check_images_masks, deform
-from minic3dm.validation import check_float
+from minic3dm.validation import check_camera_intrinsics, check_float
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,7 @@ class CameraSpec:
         check_float(self.K, "camera K", (..., 3, 3), "(3, 3) or (B, 3, 3)")
         if self.K.dim() not in (2, 3):
             raise ValueError(f"camera K must have shape (3, 3) or (B, 3, 3), got {tuple(self.K.shape)}")
+        check_camera_intrinsics(self.K, "camera K")  # invertible: the rays and the unprojection apply K^-1
 
     def batched(self, B: int, like: torch.Tensor) -> torch.Tensor:
         """K as (B, 3, 3) in the dtype and on the device of ``like``."""
@@ -255,6 +256,19 @@ class C3DM(nn.Module):
         self.beta_colour = nn.Linear(3, config.D_beta) if config.beta_colour else None
         self.history: list[dict[str, float]] = []  # per-step loss terms, filled by minic3dm.train
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype of the weights."""
+        return next(self.parameters()).dtype
+
+    def _check_device(self, **tensors) -> None:
+        """Raises ValueError unless the tensors are on the device of the weights."""
+        device = next(self.parameters()).device
+        for name, x in tensors.items():
+            if isinstance(x, torch.Tensor) and x.device != device:
+                raise ValueError(f"{name} are on {x.device}, the model's weights on {device}: move one of them "
+                                 f"(.to(device))")
+
     def _camera(self, camera: CameraSpec | None, B: int, like: torch.Tensor) -> tuple[str, torch.Tensor]:
         camera = self.config.camera if camera is None else camera
         if not isinstance(camera, CameraSpec):
@@ -272,7 +286,11 @@ class C3DM(nn.Module):
         Returns:
             C3DMOutput (maps at H' = H/2).
         """
+        self._check_device(images=images, masks=masks)
         check_images_masks(images, masks)
+        if images.dtype != self.dtype:
+            raise ValueError(f"images must be {self.dtype} like the model's weights, got {images.dtype} "
+                             f"(reconstruct casts them; or images.to({self.dtype}))")
         H, W = images.shape[-2:]
         if (H, W) != (self.config.image_size,) * 2:
             raise ValueError(f"images must be {self.config.image_size} x {self.config.image_size}, got {H} x {W}")
@@ -303,7 +321,7 @@ class C3DM(nn.Module):
         Runs in eval mode without gradients, with the camera model stored in the config.
 
         Args:
-            images: (B, 3, H, W); masks: (B, 1, H, W) bool.
+            images: (B, 3, H, W), any floating dtype (cast to the weights' dtype); masks: (B, 1, H, W) bool.
             intrinsics: optional (3, 3) or (B, 3, 3) K overriding the stored one.
 
         Returns:
@@ -311,6 +329,8 @@ class C3DM(nn.Module):
             ``depth`` (B, 1, H', W'), ``kappa`` (B, 3, H', W'), ``alpha``, ``R``, ``t``.
         """
         camera = None if intrinsics is None else CameraSpec(self.config.camera_model, intrinsics)
+        if isinstance(images, torch.Tensor) and images.is_floating_point():
+            images = images.to(self.dtype)
         was_training = self.training
         self.eval()
         try:

@@ -69,6 +69,8 @@ def check_float(x, name: str, shape: tuple, expected: str | None = None) -> None
         raise ValueError(f"{name} must have shape {expected}, got {tuple(x.shape)}")
     if not x.is_floating_point():
         raise ValueError(f"{name} must be a floating-point tensor, got {x.dtype}")
+    if x.device.type == "meta":
+        raise ValueError(f"{name} is on the meta device, which holds shapes but no values")
     if not torch.isfinite(x).all():
         raise ValueError(f"{name} must be finite, got NaN or inf")
 

@@ -313,6 +313,58 @@ def test_batch_size_above_the_dataset_size_names_the_option(samples):
         train_c3dm(samples, teacher_for(samples), TrainConfig(max_steps=1, progress=False))
 
 
+@pytest.mark.parametrize("teacher, config, message", [
+    ("right", {"max_steps": 2}, r"^config must be a TrainConfig .*got dict"),
+    (None, TrainConfig(batch_size=2, max_steps=1, progress=False),
+     r"^teacher must be a fitted teacher .*got NoneType without basis, alpha, R"),
+])
+def test_train_c3dm_names_a_config_or_teacher_of_the_wrong_kind(teacher, config, message, samples):
+    with pytest.raises(ValueError, match=message):
+        train_c3dm(samples, teacher_for(samples) if teacher == "right" else teacher, config)
+
+
+@pytest.fixture(scope="module")
+def tiny_model(rendered):
+    from minic3dm.model import C3DM
+    from minic3dm.train import default_model_config
+
+    torch.manual_seed(0)
+    return C3DM(default_model_config(rendered[0], 1, widths=(4, 4, 4, 4), fused_channels=4, phi_hidden=4,
+                                     head_hidden=8, mlp_hidden=8, D_beta=2))
+
+
+def test_reconstruct_accepts_float64_images_and_casts_them(tiny_model, samples):
+    images, masks = torch.stack([s["image"] for s in samples]), torch.stack([s["mask"] for s in samples])
+    assert torch.equal(tiny_model.reconstruct(images.double(), masks).depth, tiny_model.reconstruct(images, masks).depth)
+    with pytest.raises(ValueError, match=r"^images must be torch.float32 like the model's weights, got torch.float64"):
+        tiny_model(images.double(), masks)
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("zero intrinsics", r"^camera K must have the form \[\[f_x, s, c_x\]"),
+    ("zero focal length", r"^camera K must have positive focal lengths"),
+    ("meta images", r"^images are on meta, the model's weights on cpu"),
+    ("meta masks", r"^masks are on meta, the model's weights on cpu"),
+    ("meta intrinsics", r"^camera K is on the meta device"),
+])
+def test_reconstruct_names_singular_intrinsics_and_tensors_without_values(damage, message, tiny_model, samples):
+    images, masks = torch.stack([s["image"] for s in samples]), torch.stack([s["mask"] for s in samples])
+    K = torch.stack([s["intrinsics"] for s in samples])
+    if damage == "zero intrinsics":
+        K = torch.zeros_like(K)
+    elif damage == "zero focal length":
+        K = K.clone()
+        K[BAD, 0, 0] = 0.0
+    elif damage == "meta intrinsics":
+        K = K.to("meta")
+    elif damage == "meta images":
+        images = images.to("meta")
+    else:
+        masks = masks.to("meta")
+    with pytest.raises(ValueError, match=message):
+        tiny_model.reconstruct(images, masks, intrinsics=K)
+
+
 @pytest.mark.parametrize("options, message", [
     (dict(image_size=100_000), rf"image_size must be an int in \[16, {MAX_IMAGE_SIZE}\], got 100000"),
     (dict(image_size=True), "image_size must be an int >= 16"),

@@ -226,6 +226,13 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
     Returns:
         The trained C3DM (on ``config.device``, in train mode) with ``model.history``.
     """
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"config must be a TrainConfig (e.g. TrainConfig(max_steps=100), or a recipe's "
+                         f"train_config), got {type(config).__name__}")
+    missing = [name for name in ("basis", "alpha", "R") if not hasattr(teacher, name)]
+    if missing:
+        raise ValueError(f"teacher must be a fitted teacher (fit_teacher or Recipe.fit_teacher: basis, alpha, R), "
+                         f"got {type(teacher).__name__} without {', '.join(missing)}")
     check_samples(dataset)
     if config.checkpoint_path:
         check_checkpoint_path(config.checkpoint_path)
