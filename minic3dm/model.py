@@ -39,7 +39,8 @@ from minic3dm.checkpoint import CheckpointError, read_torch_file
 from minic3dm.io import replace_atomically, short_reason
 from minic3dm.losses.maps import check_masks, flatten_map
 from minic3dm.losses.reprojection import solve_translation
-from minic3dm.nets import BasisMLP, Backbone, CanonicalMapHead, GlobalHeads, TextureMLP, check_images_masks, deform
+from minic3dm.nets import (LAST_STRIDE, BasisMLP, Backbone, CanonicalMapHead, GlobalHeads, TextureMLP, check_images_masks,
+                           deform, map_size)
 from minic3dm.validation import check_camera_intrinsics, check_float
 
 
@@ -139,8 +140,8 @@ class C3DMConfig:
         for name in ("D_beta", "fused_channels", "phi_hidden", "head_hidden", "mlp_hidden"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
-        if not (isinstance(self.image_size, int) and self.image_size > 0 and self.image_size % 16 == 0):
-            raise ValueError(f"image_size must be a positive multiple of 16, got {self.image_size!r}")
+        if not (isinstance(self.image_size, int) and self.image_size > 0 and self.image_size % LAST_STRIDE == 0):
+            raise ValueError(f"image_size must be a positive multiple of {LAST_STRIDE}, got {self.image_size!r}")
         if len(self.intrinsics) != 3 or any(len(row) != 3 for row in self.intrinsics):
             raise ValueError(f"intrinsics must be a 3 x 3 matrix, got {self.intrinsics!r}")
         for name in ("sphere_residual", "phi_context", "beta_colour"):
@@ -151,6 +152,11 @@ class C3DMConfig:
     @property
     def K(self) -> torch.Tensor:
         return torch.tensor(self.intrinsics, dtype=torch.float32)
+
+    @property
+    def map_size(self) -> tuple[int, int]:
+        """(H', W') of the maps (``nets.map_size``)."""
+        return map_size((self.image_size, self.image_size))
 
     @property
     def camera(self) -> CameraSpec:
@@ -248,7 +254,7 @@ class C3DM(nn.Module):
         # The global heads read the whole last-stage map (H/16 x W/16 x widths[-1]), flattened,
         # not its spatial mean: after GroupNorm that mean hardly varies between images, and a
         # rotation head reading it did not learn on cars (benchmarks/RESULTS.md, "Design choices").
-        last_stage_features = config.widths[-1] * (config.image_size // 16) ** 2
+        last_stage_features = config.widths[-1] * (config.image_size // LAST_STRIDE) ** 2
         self.heads = GlobalHeads(last_stage_features, config.D, config.D_beta, config.head_hidden)
         self.B = BasisMLP(config.D, config.mlp_hidden, config.sphere_residual)
         self.C = TextureMLP(config.D_beta, config.mlp_hidden)

@@ -13,7 +13,8 @@ Five small modules, composed by ``minic3dm.model``:
 - ``TextureMLP`` = C(kappa, beta): the same kind of MLP giving the albedo, Eq. (3).
 
 Resolution: for an H x W input the maps (``kappa``, the basis map, points, depth) have
-H' = H/2 and W' = W/2, the resolution of the first stage (App. A's "first auxiliary branch").
+H' = H/2 and W' = W/2 (``MAP_STRIDE``, ``map_size``), the resolution of the first stage (App.
+A's "first auxiliary branch"); the global heads read the last stage, at H/16 (``LAST_STRIDE``).
 Half resolution makes the per-pixel MLP B four times cheaper than full resolution while a
 64 x 64 image still gives 1024 map pixels. Map pixel ``[i', j']`` covers input pixels
 ``[2i', 2i'+2) x [2j', 2j'+2)``; its centre is ``(2j' + 1, 2i' + 1)`` in input pixels.
@@ -32,6 +33,17 @@ from torch import nn
 
 from minic3dm.geometry import matrix_to_rotation_6d, rotation_6d_to_matrix
 from minic3dm.validation import check_float
+
+MAP_STRIDE = 2
+"""Input pixels per map pixel along each axis: C3DM's maps are at the first backbone stage's resolution."""
+LAST_STRIDE = 16
+"""The stride of the last (fourth) backbone stage, which the global heads read; image sides are multiples of it."""
+
+
+def map_size(size: tuple[int, int]) -> tuple[int, int]:
+    """(H', W') of C3DM's maps for an input of ``size`` (..., H, W): ``(H, W) // MAP_STRIDE``."""
+    H, W = size[-2:]
+    return H // MAP_STRIDE, W // MAP_STRIDE
 
 
 def _conv_block(c_in: int, c_out: int, stride: int = 1, groups: int = 8) -> nn.Sequential:
@@ -89,11 +101,11 @@ class Backbone(nn.Module):
         if check:
             check_images_masks(images, masks)
         H, W = images.shape[-2:]
-        if check and (H % 16 or W % 16):
-            raise ValueError(f"images height and width must be divisible by 16, got {H} x {W}")
+        if check and (H % LAST_STRIDE or W % LAST_STRIDE):
+            raise ValueError(f"images height and width must be divisible by {LAST_STRIDE}, got {H} x {W}")
         m = masks.to(images.dtype)
         h = torch.cat([images * m, m], dim=1)  # (B, 4, H, W)
-        size = (H // 2, W // 2)
+        size = map_size((H, W))
         fused = 0
         for stage, lateral in zip(self.stages, self.lateral):
             h = stage(h)

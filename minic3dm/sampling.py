@@ -32,6 +32,7 @@ import torch
 
 from minic3dm.geometry import CAMERA_MODELS
 from minic3dm.losses.maps import resize_mask
+from minic3dm.nets import map_size
 from minic3dm.validation import check_camera_intrinsics, check_float
 
 REQUIRED_KEYS = ("image", "mask", "keypoints", "keypoint_visibility", "intrinsics", "camera")
@@ -213,10 +214,10 @@ def check_samples(samples: Sequence[dict], name: str = "dataset") -> None:
             raise ValueError(f"{where}['mask'] must be bool (1, {H}, {W}), got {mask.dtype} {tuple(mask.shape)}")
         if not mask.any():
             raise ValueError(f"{where}['mask'] has no foreground pixel")
-        if not resize_mask(mask[None], (H // 2, W // 2)).any():
+        if not resize_mask(mask[None], map_size((H, W))).any():
             raise ValueError(f"{where}['mask'] has {int(mask.sum())} foreground pixel(s), too few for the model's "
-                             f"{H // 2} x {W // 2} maps (a map pixel is foreground when at least 2 of its 4 "
-                             f"input pixels are)")
+                             f"{' x '.join(map(str, map_size((H, W))))} maps (a map pixel is foreground when at least "
+                             f"half of its input pixels are)")
         kp, vis = s["keypoints"], s["keypoint_visibility"]
         if kp.dim() != 2 or kp.shape[1] != 2:
             raise ValueError(f"{where}['keypoints'] must have shape (K, 2), got {tuple(kp.shape)}")

@@ -49,6 +49,7 @@ import torch
 
 from minic3dm.geometry import CAMERA_MODELS
 from minic3dm.io import create_folder_atomically, read_npz, save_png
+from minic3dm.nets import LAST_STRIDE
 from minic3dm.sampling import check_samples
 from minic3dm.validation import check_camera_intrinsics
 
@@ -159,8 +160,8 @@ def _read_ground_truth(path: Path) -> dict:
 
 
 def _check_image_size(H: int, W: int, where) -> None:
-    if H != W or H % 16:
-        raise UserDataError(f"{where}: images must be square with a side divisible by 16 (e.g. 64 x 64), "
+    if H != W or H % LAST_STRIDE:
+        raise UserDataError(f"{where}: images must be square with a side divisible by {LAST_STRIDE} (e.g. 64 x 64), "
                             f"got {W} x {H}")
 
 

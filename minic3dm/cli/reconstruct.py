@@ -67,11 +67,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     if (H, W) != (size, size):
         parser.error(f"argument images: {args.images} holds {W} x {H} images, the model of {args.run} takes "
                      f"{size} x {size} (resize the images and masks to {size} x {size})")
-    covered = resize_mask(args.mask_tensor, (H // 2, W // 2)).flatten(1).any(1)
+    covered = resize_mask(args.mask_tensor, args.model.config.map_size).flatten(1).any(1)
     if not covered.all():
         name = args.names[int((~covered).nonzero()[0])]
         parser.error(f"argument --masks: {args.masks / name}.png has too few foreground pixels for the model's "
-                     f"{H // 2} x {W // 2} maps (a map pixel is foreground when 2 of its 4 pixels are)")
+                     f"{' x '.join(map(str, args.model.config.map_size))} maps (a map pixel is foreground when at "
+                     f"least half of its pixels are)")
     return args
 
 

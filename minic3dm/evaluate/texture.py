@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from minic3dm.losses.maps import resize_mask
+from minic3dm.nets import map_size
 
 
 def masked_colour_error(rendered: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -34,7 +35,7 @@ def at_map_resolution(images: torch.Tensor, masks: torch.Tensor) -> tuple[torch.
     Returns:
         (N, 3, H/2, W/2) float and (N, 1, H/2, W/2) bool.
     """
-    size = (images.shape[-2] // 2, images.shape[-1] // 2)
+    size = map_size(images.shape)
     return F.interpolate(images.float(), size=size, mode="area"), resize_mask(masks, size)
 
 
