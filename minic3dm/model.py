@@ -90,7 +90,9 @@ class C3DMConfig:
         mlp_hidden: width of the basis and texture MLPs B and C. 64: at 128 these per-pixel
             MLPs doubled the training step time on the CPU.
         camera_model: ``"orthographic"`` or ``"perspective"``.
-        intrinsics: (3, 3) K as nested tuples, in input pixels.
+        intrinsics: (3, 3) K as nested tuples, in input pixels; None (the default): the
+            orthographic default for ``image_size`` (``geometry.default_intrinsics``). Training
+            takes the data's (``train.default_model_config``).
         ortho_distance: the ``t_z`` given to orthographic reconstructions (unobservable).
         sphere_residual: ours: B's mean shape is ``kappa + MLP_0(kappa)`` (``nets.BasisMLP``),
             a unit sphere plus a learned residual, instead of the plain MLP of App. A. The
@@ -124,7 +126,7 @@ class C3DMConfig:
     head_hidden: int = 128
     mlp_hidden: int = 64
     camera_model: str = "orthographic"
-    intrinsics: tuple[tuple[float, ...], ...] = ((64.0, 0.0, 32.0), (0.0, 64.0, 32.0), (0.0, 0.0, 1.0))
+    intrinsics: tuple[tuple[float, ...], ...] | None = None
     ortho_distance: float = 5.0
     sphere_residual: bool = True
     phi_context: bool = False
@@ -132,7 +134,6 @@ class C3DMConfig:
 
     def __post_init__(self):
         self.widths = tuple(int(w) for w in self.widths)
-        self.intrinsics = tuple(tuple(float(v) for v in row) for row in self.intrinsics)
         if not (isinstance(self.D, int) and self.D >= 0):
             raise ValueError(f"D must be an int >= 0, got {self.D!r}")
         if len(self.widths) != 4 or min(self.widths) < 1:
@@ -142,6 +143,9 @@ class C3DMConfig:
                 raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
         if not (isinstance(self.image_size, int) and self.image_size > 0 and self.image_size % LAST_STRIDE == 0):
             raise ValueError(f"image_size must be a positive multiple of {LAST_STRIDE}, got {self.image_size!r}")
+        if self.intrinsics is None:
+            self.intrinsics = geometry.default_intrinsics(self.image_size).tolist()
+        self.intrinsics = tuple(tuple(float(v) for v in row) for row in self.intrinsics)
         if len(self.intrinsics) != 3 or any(len(row) != 3 for row in self.intrinsics):
             raise ValueError(f"intrinsics must be a 3 x 3 matrix, got {self.intrinsics!r}")
         for name in ("sphere_residual", "phi_context", "beta_colour"):

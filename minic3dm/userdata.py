@@ -23,8 +23,9 @@ Layout of a dataset folder ``DIR``::
         camera        ()        str     optional: "orthographic" (default) or "perspective"
         intrinsics    (3, 3) or (N, 3, 3) float   [[f_x, s, c_x], [0, f_y, c_y], [0, 0, 1]],
                                         f_x, f_y > 0; optional for orthographic (default
-                                        f = H / 3 pixels per unit, principal point at the
-                                        centre), required for perspective (pixels)
+                                        geometry.default_intrinsics: f = H / 3 pixels per
+                                        unit, principal point at the centre), required for
+                                        perspective (pixels)
         instance_ids  (N,)      int     optional: images of one object instance share an
                                         id (the appearance loss compares other instances
                                         only, and held-out splits keep instances apart);
@@ -47,7 +48,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from minic3dm.geometry import CAMERA_MODELS
+from minic3dm.geometry import CAMERA_MODELS, default_intrinsics
 from minic3dm.io import create_folder_atomically, read_npz, save_png
 from minic3dm.nets import LAST_STRIDE
 from minic3dm.sampling import check_samples
@@ -182,8 +183,7 @@ def _intrinsics(annotations: dict, camera: str, N: int, H: int, W: int, where: s
     if "intrinsics" not in annotations:
         if camera == "perspective":
             raise UserDataError(f"{where}: 'intrinsics' (3, 3) or (N, 3, 3) is required for a perspective camera")
-        f = H / 3.0
-        return np.tile(np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]], np.float32), (N, 1, 1))
+        return np.tile(default_intrinsics(H, W).numpy(), (N, 1, 1))
     K = annotations["intrinsics"]
     if not np.issubdtype(K.dtype, np.number):
         raise UserDataError(f"{where}: 'intrinsics' must be a numeric array, got dtype {K.dtype}")

@@ -26,15 +26,15 @@ Eq. (4); the ray-projection loss is Eq. (16), the closed-form perspective transl
 (Appendix C); the rotation distance ``d_eps`` is Eq. (18) (Appendix D).
 """
 from minic3dm.geometry.alignment import procrustes
-from minic3dm.geometry.cameras import (CAMERA_MODELS, pixel_rays, project, project_orthographic, project_perspective,
-                                       unproject_orthographic)
+from minic3dm.geometry.cameras import (CAMERA_MODELS, default_intrinsics, pixel_rays, project, project_orthographic,
+                                       project_perspective, unproject_orthographic)
 from minic3dm.geometry.penalties import pseudo_huber
 from minic3dm.geometry.rotations import (matrix_to_rotation_6d, random_rotations, rotation_6d_to_matrix, rotation_angle,
                                          rotation_distance, rotation_pseudo_huber, so3_exp, so3_log)
 from minic3dm.geometry.translations import orthographic_translation, perspective_translation, ray_distance
 
 __all__ = [
-    "CAMERA_MODELS", "matrix_to_rotation_6d", "orthographic_translation", "perspective_translation", "pixel_rays",
+    "CAMERA_MODELS", "default_intrinsics", "matrix_to_rotation_6d", "orthographic_translation", "perspective_translation", "pixel_rays",
     "procrustes", "project", "project_orthographic", "project_perspective", "pseudo_huber", "random_rotations",
     "ray_distance", "rotation_6d_to_matrix", "rotation_angle", "rotation_distance", "rotation_pseudo_huber", "so3_exp", "so3_log",
     "unproject_orthographic",

@@ -10,6 +10,24 @@ from minic3dm.validation import check_float
 CAMERA_MODELS = ("orthographic", "perspective")
 
 
+def default_intrinsics(H: int, W: int | None = None) -> torch.Tensor:
+    """The intrinsics assumed when a camera gives none: (3, 3) float32 ``[[f, 0, W/2], [0, f, H/2],
+    [0, 0, 1]]`` with ``f = H / 3`` pixels per unit, the principal point at the image centre.
+
+    An orthographic camera's focal length only scales the shape, so any f would do; ``H / 3``
+    makes an object of unit radius span two thirds of the image, as the built-in orthographic
+    categories do (``data_synth``: f of 15.5 and 23 pixels at H = 64, against 21.3). A
+    perspective camera has no such default: its f sets how depth foreshortens and must come
+    with the data (``minic3dm.userdata`` requires it).
+
+    Args:
+        H, W: the image height and width in pixels (W None: square).
+    """
+    W = H if W is None else W
+    f = H / 3.0
+    return torch.tensor([[f, 0.0, W / 2], [0.0, f, H / 2], [0.0, 0.0, 1.0]], dtype=torch.float32)
+
+
 def project_orthographic(X: torch.Tensor, K: torch.Tensor | None = None, *, check: bool = True) -> torch.Tensor:
     """App. C orthographic camera ``pi(X) = [x1, x2]``, mapped to pixels by K.
 
