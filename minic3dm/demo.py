@@ -40,8 +40,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -52,9 +50,9 @@ from tqdm.auto import tqdm
 
 from data_synth.dataset import MAX_IMAGE_SIZE
 from minic3dm import recipes, viz
+from minic3dm.cli.options import min_k_batch_problem, output_problem, positive, teacher_config
 from minic3dm.evaluate import protocol
 from minic3dm.io import save_figure, write_ply, write_text
-from minic3dm.nrsfm import C3DPOConfig
 from minic3dm.train import TrainConfig, train_c3dm
 from minic3dm.userdata import UserDataError, load_user_dataset
 from minic3dm.validation import check_device
@@ -69,68 +67,42 @@ COLUMNS = ("d_depth", "d_pcl", "kappa err", "tex err")
 # ----------------------------------------------------------------------------- options
 
 
-def _positive(kind):
-    def parse(text):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
-                                             f"got {text!r}") from None
-        if not (value > 0 and math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"must be {'' if kind is int else 'a finite number '}> 0, got {text}")
-        return value
-    return parse
-
-
-def _output_problem(out: Path) -> str | None:
-    """Why the demo could not write into the folder ``out`` (None: it can), checked before any work."""
-    if out.exists():
-        if not out.is_dir():
-            return f"{out} exists and is not a folder"
-        return None if os.access(out, os.W_OK | os.X_OK) else f"{out}: the folder is not writable"
-    parent = next(p for p in out.absolute().parents if p.exists())
-    if not parent.is_dir():
-        return f"{parent} is not a folder, so {out} cannot be created"
-    return None if os.access(parent, os.W_OK | os.X_OK) else f"{out} cannot be created ({parent} is not writable)"
-
-
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m minic3dm.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--category", choices=CATEGORIES, default="car", help="synthetic category (default car; ignored with --data)")
     parser.add_argument("--data", type=Path, default=None, help="your own dataset folder (see minic3dm.userdata)")
-    parser.add_argument("--steps", type=_positive(int), default=None,
+    parser.add_argument("--steps", type=positive(int), default=None,
                         help="C3DM training steps (default: the recipe's demo_steps, which keep the demo near 5 "
                              "minutes on 2 idle cores)")
-    parser.add_argument("--minutes", type=_positive(float), default=None,
+    parser.add_argument("--minutes", type=positive(float), default=None,
                         help="also stop training after this many wall-clock minutes (default: no time limit, so that "
                              "the same seed gives the same table)")
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out/)")
     parser.add_argument("--device", default="cpu", help="torch device for C3DM (default cpu)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the data, teacher and training (>= 0)")
-    parser.add_argument("--n-train", type=_positive(int), default=None,
+    parser.add_argument("--n-train", type=positive(int), default=None,
                         help="rendered training images (default: the recipe's, 2000: C3DPO on car needs them)")
-    parser.add_argument("--n-test", type=_positive(int), default=protocol.PROTOCOL.n_test,
+    parser.add_argument("--n-test", type=positive(int), default=protocol.PROTOCOL.n_test,
                         help=f"rendered held-out images (default {protocol.PROTOCOL.n_test}, the protocol's)")
-    parser.add_argument("--image-size", type=_positive(int), default=None,
+    parser.add_argument("--image-size", type=positive(int), default=None,
                         help="rendered image side, a multiple of 16 (default: the recipe's, 64)")
-    parser.add_argument("--n-basis", type=_positive(int), default=None,
+    parser.add_argument("--n-basis", type=positive(int), default=None,
                         help="shape basis size D (default: the recipe's, minic3dm.recipes)")
-    parser.add_argument("--teacher-steps", type=_positive(int), default=None,
+    parser.add_argument("--teacher-steps", type=positive(int), default=None,
                         help="C3DPO steps of each stage, fit and refinement (default: C3DPOConfig's 600 / 1500)")
-    parser.add_argument("--batch-size", type=_positive(int), default=TrainConfig.batch_size,
+    parser.add_argument("--batch-size", type=positive(int), default=TrainConfig.batch_size,
                         help=f"C3DM images per batch (default {TrainConfig.batch_size}, App. A; capped at the number "
                              f"of images it is drawn from)")
     args = parser.parse_args(argv)
     if args.seed < 0:
         parser.error(f"argument --seed: must be >= 0, got {args.seed}")
-    if args.batch_size < 2:
-        parser.error(f"argument --batch-size: must be >= 2 (the min-k perceptual loss compares the images of a "
-                     f"batch), got {args.batch_size}")
+    if min_k_batch_problem(args.batch_size):  # every recipe trains the min-k loss
+        parser.error(min_k_batch_problem(args.batch_size))
     try:
         check_device(args.device, "argument --device")
     except ValueError as error:
         parser.error(str(error))
-    problem = _output_problem(args.out)
+    problem = output_problem(args.out)
     if problem:
         parser.error(f"argument --out: {problem}")
     recipe = recipes.get(None if args.data is not None else args.category)
@@ -165,11 +137,6 @@ def synthetic_data(category: str, n_train: int, n_test: int, image_size: int, se
 def stack(samples, key: str) -> torch.Tensor:
     """(N, ...) tensor of ``sample[key]`` over the N samples."""
     return torch.stack([s[key] for s in samples])
-
-
-def teacher_config(steps: int | None) -> C3DPOConfig | None:
-    """C3DPO's settings: ``steps`` steps for the fit and for its refinement (None: the defaults)."""
-    return None if steps is None else C3DPOConfig(n_steps=steps, n_refine_steps=steps)
 
 
 def train_config(args, recipe: recipes.Recipe, train: list[dict], teacher) -> TrainConfig:

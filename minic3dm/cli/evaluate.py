@@ -21,7 +21,7 @@ from minic3dm import demo
 from minic3dm.evaluate import protocol
 from minic3dm.checkpoint import CheckpointError
 from minic3dm.cli import runs
-from minic3dm.demo import _positive
+from minic3dm.cli.options import positive
 from minic3dm.io import write_text
 from minic3dm.userdata import UserDataError, load_user_dataset
 from minic3dm.validation import check_device
@@ -38,7 +38,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m minic3dm.evaluate", description=__doc__.split("\n")[0])
     parser.add_argument("run", type=Path, help="a run folder of python -m minic3dm.train")
     parser.add_argument("--data", type=Path, help="score every image of this dataset folder instead")
-    parser.add_argument("--n-test", type=_positive(int), default=40,
+    parser.add_argument("--n-test", type=positive(int), default=40,
                         help="rendered held-out images of a synthetic run (default 40, the demo's)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--json", type=Path, help="where the table goes (default RUN/evaluation.json)")

@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from minic3dm.checkpoint import CheckpointError
 from minic3dm.cli import runs
-from minic3dm.demo import _output_problem, _positive
+from minic3dm.cli.options import output_problem, positive
 from minic3dm.evaluate import c3dm_predictions
 from minic3dm.io import replace_atomically, save_png, write_ply
 from minic3dm.losses import resize_mask
@@ -51,7 +51,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--masks", type=Path, required=True, help="folder of their masks, same file names")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    parser.add_argument("--batch-size", type=_positive(int), default=25, help="images per forward pass")
+    parser.add_argument("--batch-size", type=positive(int), default=25, help="images per forward pass")
     args = parser.parse_args(argv)
     try:
         check_device(args.device, "argument --device")
@@ -60,7 +60,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.names, args.image_tensor, args.mask_tensor = load_image_folder(args.images, args.masks)
     except (ValueError, runs.RunError, CheckpointError, UserDataError) as error:
         parser.error(str(error))
-    problem = _output_problem(args.out)
+    problem = output_problem(args.out)
     if problem:
         parser.error(f"argument --out: {problem}")
     size, (H, W) = args.model.config.image_size, args.image_tensor.shape[-2:]

@@ -47,7 +47,7 @@ from pathlib import Path
 from minic3dm import recipes
 from minic3dm.checkpoint import CheckpointError, load_checkpoint
 from minic3dm.cli import runs
-from minic3dm.demo import _output_problem, _positive, teacher_config
+from minic3dm.cli.options import min_k_batch_problem, output_problem, positive, teacher_config
 from minic3dm.distributed import Parallel
 from minic3dm.train import TrainConfig, train_c3dm
 from minic3dm.userdata import UserDataError
@@ -83,25 +83,25 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--recipe", choices=RECIPES,
                         help="training settings by name (default: the category's; 'default' for --data)")
     limits = parser.add_mutually_exclusive_group()
-    limits.add_argument("--steps", type=_positive(int), help="train until the run has this many steps")
-    limits.add_argument("--minutes", type=_positive(float), help="train for this many minutes of wall clock")
+    limits.add_argument("--steps", type=positive(int), help="train until the run has this many steps")
+    limits.add_argument("--minutes", type=positive(float), help="train for this many minutes of wall clock")
     parser.add_argument("--out", type=Path, required=True, help="the run folder")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out with its own settings")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (under torchrun: cpu or cuda)")
     parser.add_argument("--seed", type=int, help=f"seed of the data, teacher and training (default {DEFAULTS['seed']})")
-    parser.add_argument("--batch-size", type=_positive(int),
+    parser.add_argument("--batch-size", type=positive(int),
                         help=f"images per batch, of all processes together (default {DEFAULTS['batch_size']})")
-    parser.add_argument("--n-train", type=_positive(int), help=f"rendered training images (default: the recipe's, {recipes.Recipe.n_train})")
-    parser.add_argument("--image-size", type=_positive(int),
+    parser.add_argument("--n-train", type=positive(int), help=f"rendered training images (default: the recipe's, {recipes.Recipe.n_train})")
+    parser.add_argument("--image-size", type=positive(int),
                         help=f"rendered image side, a multiple of 16 (default: the recipe's, {recipes.Recipe.image_size})")
-    parser.add_argument("--n-basis", type=_positive(int), help="teacher basis size D (default: the category's)")
-    parser.add_argument("--teacher-steps", type=_positive(int),
+    parser.add_argument("--n-basis", type=positive(int), help="teacher basis size D (default: the category's)")
+    parser.add_argument("--teacher-steps", type=positive(int),
                         help="C3DPO steps of each stage (default: C3DPOConfig's)")
     parser.add_argument("--fresh-pool", type=int,
                         help=f"samples rendered per fresh pool (default: the recipe's, {recipes.Recipe.fresh_pool} for a --category; "
                              f"0: the fixed set)")
-    parser.add_argument("--fresh-every", type=_positive(int), help=f"steps between fresh pools (default: the recipe's, {recipes.Recipe.fresh_every})")
-    parser.add_argument("--checkpoint-every", type=_positive(int), default=100, help="steps between checkpoints")
+    parser.add_argument("--fresh-every", type=positive(int), help=f"steps between fresh pools (default: the recipe's, {recipes.Recipe.fresh_every})")
+    parser.add_argument("--checkpoint-every", type=positive(int), default=100, help="steps between checkpoints")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     return parser
 
@@ -164,11 +164,9 @@ def _check_settings(settings: dict, parser, world_size: int) -> None:
 
 def _check_data(settings: dict, train: list[dict], recipe: recipes.Recipe, parser, world_size: int) -> None:
     """The checks that need the training data and the run's recipe."""
-    B, share = settings["batch_size"], settings["batch_size"] // world_size
-    if recipe.weights.w_percep and share < 2:
-        parser.error(f"argument --batch-size: each of the {world_size} processes gets {share} image(s) of a batch "
-                     f"of {B}, and the min-k perceptual loss compares the images of a process: give at least "
-                     f"{2 * world_size}")
+    B = settings["batch_size"]
+    if recipe.weights.w_percep and min_k_batch_problem(B, world_size):
+        parser.error(min_k_batch_problem(B, world_size))
     pool = settings["fresh_pool"] or len(train)
     if B > pool:
         parser.error(f"argument --batch-size: {B} is more than the {pool} training images it is drawn from")
@@ -182,7 +180,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         check_device(args.device, "argument --device")
     except ValueError as error:
         parser.error(str(error))
-    problem = _output_problem(args.out)
+    problem = output_problem(args.out)
     if problem:
         parser.error(f"argument --out: {problem}")
     args.settings, args.limits = _settings(args, parser)

@@ -16,6 +16,21 @@ from minic3dm.losses.maps import (check_camera_model, check_eps, check_intrinsic
                                   flatten_map, map_pixel_centres, resize_mask, sample_at_pixels)
 from minic3dm.validation import check_float
 
+MIN_BATCH = 2
+"""Images each process needs in a batch for this loss: it compares every image with the others of its batch."""
+
+
+def batch_problem(batch_size: int, processes: int = 1) -> str | None:
+    """Why batches of ``batch_size`` images, split over ``processes``, cannot train this loss
+    (None: they can), worded to follow the name of the option (``"batch_size "``)."""
+    share = batch_size // processes
+    if share >= MIN_BATCH:
+        return None
+    if processes == 1:
+        return f"must be >= {MIN_BATCH} (the min-k perceptual loss compares the images of a batch), got {batch_size}"
+    return (f"must be >= {MIN_BATCH * processes}: each of the {processes} processes gets {share} image(s) of a batch "
+            f"of {batch_size}, and the min-k perceptual loss compares the images of a process")
+
 
 def _check_features(features, B: int) -> None:
     if not isinstance(features, (list, tuple)) or not features:

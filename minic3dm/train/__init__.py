@@ -60,6 +60,7 @@ from minic3dm.checkpoint import (CheckpointError, check_checkpoint_path, check_r
                                  save_checkpoint)
 from minic3dm.features import FilterBankFeatures, PhotometricFeatures
 from minic3dm.losses import LossWeights, total_loss
+from minic3dm.losses.min_k import batch_problem
 from minic3dm.model import C3DM, C3DMConfig, CameraSpec
 from minic3dm.pools import FreshPools, PoolCache, TrainingPool
 from minic3dm.sampling import allowed_pairs, check_samples, collate
@@ -268,8 +269,9 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
         for name, value in (("teacher.alpha", alpha_star), ("teacher.R", R_star)):
             if not torch.isfinite(value).all():
                 raise ValueError(f"{name} must be finite for every sample the teacher fitted, got NaN or inf")
-    if config.batch_size < 2 and config.weights.w_percep:
-        raise ValueError("batch_size must be >= 2 for the min-k perceptual loss (w_percep > 0)")
+    problem = batch_problem(config.batch_size, 1 if parallel is None else parallel.world_size)
+    if problem and config.weights.w_percep:
+        raise ValueError(f"config.batch_size {problem} (or weights.w_percep = 0)")
     pool_size = config.fresh_pool if fresh else len(dataset)
     if config.batch_size > pool_size:
         raise ValueError(f"config.batch_size is {config.batch_size}, more than the {pool_size} samples it is drawn "
