@@ -49,19 +49,13 @@ from minic3dm.pools import PoolCache  # noqa: E402
 from minic3dm.train import train_c3dm  # noqa: E402
 from results_page import command, commit, provenance, write_section  # noqa: E402  (same folder)
 from workers import pool_map  # noqa: E402
+from ablations import ablated  # noqa: E402  (same folder)
 
 SECTION = "## C3DM: {category}"
 RUNS_JSON = "c3dm_{category}.json"
 """With ``--results``: every run's rows, next to the results page (notebook 08 loads the car's)."""
-ABLATIONS = {
-    "no repro": {"w_repro": 0.0},
-    "no percep": {"w_percep": 0.0},
-    "no emb-align": {"w_emb_align": 0.0},
-    "no mask": {"w_mask": 0.0},
-    "no tex": {"w_tex_photo": 0.0, "w_tex_percep": 0.0},
-    "photometric features": "photometric",
-    "filter-bank features": "filterbank",
-}
+ABLATIONS = ("no repro", "no percep", "no emb-align", "no mask", "no tex", "photometric features", "filter-bank features")
+"""The ablations this script can train (``ablations.py``), in the order of its table."""
 TARGETS = {"no repro": "d_depth", "no percep": "kappa err", "no emb-align": "kappa err", "no mask": "d_depth",
            "no tex": "tex err", "photometric features": "kappa err", "filter-bank features": "kappa err"}
 RUN_COLUMNS = ("d_depth", "d_pcl", "kappa err", "rot err", "tex err")
@@ -69,10 +63,7 @@ RUN_COLUMNS = ("d_depth", "d_pcl", "kappa err", "rot err", "tex err")
 
 def variant_recipe(recipe: recipes.Recipe, variant: str) -> recipes.Recipe:
     """The recipe with the ablation ``variant`` applied ("full": unchanged)."""
-    if variant == "full":
-        return recipe
-    change = ABLATIONS[variant]
-    return recipe.with_weights(**change) if isinstance(change, dict) else dataclasses.replace(recipe, features=change)
+    return ablated(recipe, variant)
 
 
 def applies(variant: str, recipe: recipes.Recipe) -> bool:

@@ -55,12 +55,12 @@ from minic3dm.pools import PoolCache  # noqa: E402
 from minic3dm.train import train_c3dm  # noqa: E402
 from results_page import command, commit, provenance, write_section  # noqa: E402
 from workers import pool_map  # noqa: E402
+from ablations import ablated  # noqa: E402
 
 SECTION = "## Paper Tables 1-2 and Figures 4-5 (benchmarks/reproduce_tables.py)"
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
-VARIANTS = {"no repro": {"w_repro": 0.0}, "no basis": {"w_basis": 0.0}, "no percep": {"w_percep": 0.0},
-            "no emb-align": {"w_emb_align": 0.0}, "no mask": {"w_mask": 0.0}, "full": {}}
-"""Table 1's rows (the paper's, plus "no mask" for the recipes that train the mask loss, Eq. 9)."""
+VARIANTS = ("no repro", "no basis", "no percep", "no emb-align", "no mask", "full")
+"""Table 1's rows (``ablations.py``; the paper's, plus "no mask" for the recipes that train the mask loss, Eq. 9)."""
 PAPER_TABLE1 = {  # Table 1 of the paper: Frei. Cars d_depth and d_pcl, Fl. Face d_pcl (other units)
     "no repro": (0.548, 0.247, 6.582), "no basis": (0.550, 0.462, 7.406), "no percep": (0.361, 0.141, 5.647),
     "no emb-align": (0.498, 0.186, 5.592), "full": (0.311, 0.123, 5.574),
@@ -164,7 +164,7 @@ def run_job(job: tuple) -> dict:
     source = recipe.fresh_source()  # the variants train on the same fresh pools: rendered and lifted once
     cache = PoolCache(source, teacher) if source is not None else None
     for variant in variants(name):
-        out["table1"][variant], outputs = scored(recipe.with_weights(**VARIANTS[variant]), teacher, variant, cache)
+        out["table1"][variant], outputs = scored(ablated(recipe, variant), teacher, variant, cache)
         if variant == "full":
             full_outputs = outputs
     del cache  # frees the pools: the rigid run's teacher lifts its own
