@@ -11,7 +11,7 @@ import torch
 
 from data_synth import get_category, make_dataset, render_batch, view_rotation
 from minic3dm.evaluate import (RigidTeacher, Similarity, c3dm_clouds, c3dm_predictions, d_depth, d_pcl,
-                               fill_missing, gt_cloud, keypoint_clouds, mean_shape_depth, normalise_gt_points,
+                               fill_missing, gt_cloud, mean_shape_depth, normalise_gt_points,
                                rigid_teacher, teacher_frame, template_clouds, template_depth)
 from minic3dm.geometry import random_rotations
 from minic3dm.model import C3DM, C3DMConfig
@@ -117,16 +117,9 @@ def test_per_axis_ground_truth_does_not_depend_on_the_camera():
         gt_cloud(out["mesh_vertices"][0], category.faces, 10, per_axis=True)
 
 
-def test_keypoint_clouds_of_a_perfect_teacher_match_the_true_keypoints():
+def test_template_clouds_are_one_shape_in_several_poses():
     category = get_category("face")
     R, t = poses(2, seed=4, distance=category.camera.distance)
-    out = render_batch(category, R, t, 32)
-    template_kp = category.keypoints_on(category.template_mesh()[0])
-    teacher = SimpleNamespace(basis=template_kp[None], R=R, keypoints_3d=out["keypoints_3d"])
-    sparse = keypoint_clouds(teacher, mean_only=True)  # R B_0: the true keypoints up to translation
-    for i in range(2):
-        assert d_pcl(sparse[i], out["keypoints_3d"][i]) < 1e-5
-    assert torch.equal(keypoint_clouds(teacher), out["keypoints_3d"])
     cloud = template_clouds(category, R, 200, seed=0)
     assert cloud.shape == (2, 200, 3)
     assert d_pcl(cloud[0], cloud[1]) < 1e-5  # one shape, two poses

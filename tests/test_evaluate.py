@@ -7,8 +7,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from minic3dm.evaluate import (ICPSettings, align_for_pcl, canonical_map_error, chamfer, d_depth, d_pcl,
-                               dense_correspondence_accuracy, fit_kappa_alignment, fscore, fscore_curve,
-                               normalise_gt_points, pck, sample_mesh_points)
+                               fit_kappa_alignment, fscore, fscore_curve,
+                               normalise_gt_points, sample_mesh_points)
 from minic3dm.evaluate.alignment import _icp, _rigid_procrustes, cube_rotations
 from minic3dm.geometry import procrustes
 
@@ -228,35 +228,6 @@ def test_d_depth_batched_is_per_image_and_matches_a_loop():
         assert out[b] == pytest.approx(min(errors), rel=1e-12)
 
 
-# ----------------------------------------------------------------------------- PCK
-
-
-def test_pck_hand_case():
-    gt = np.array([[[0.0, 0.0], [10.0, 0.0], [0.0, 5.0]],
-                   [[0.0, 0.0], [20.0, 20.0], [5.0, 5.0]]])
-    pred = np.array([[[0.5, 0.0], [10.0, 2.0], [0.0, 5.9]],
-                     [[1.0, 1.0], [20.0, 23.0], [np.nan, np.nan]]])
-    visibility = np.array([[True, True, True], [True, True, False]])
-    # Reference sides 10 and 20 -> radii 1 and 2 px: hits 0.5, 0.9, 1.41; misses 2 and 3.
-    assert pck(pred, gt, visibility) == pytest.approx(3 / 5)
-    assert pck(pred, gt, visibility, threshold=0.1, reference=30.0) == pytest.approx(5 / 5)
-    assert pck(pred, gt, visibility, reference=np.array([10.0, 5.0])) == pytest.approx(2 / 5)
-
-
-def test_pck_matches_a_loop():
-    rng = np.random.default_rng(13)
-    gt = rng.random((6, 9, 2)) * 50
-    pred = gt + rng.normal(size=gt.shape) * 3
-    visibility = rng.random((6, 9)) > 0.3
-    hits = []
-    for n in range(6):
-        seen = gt[n][visibility[n]]
-        side = (seen.max(0) - seen.min(0)).max()
-        hits += [np.linalg.norm(pred[n, k] - gt[n, k]) <= 0.15 * side for k in range(9) if visibility[n, k]]
-    value = pck(torch.from_numpy(pred), gt, torch.from_numpy(visibility), threshold=0.15)
-    assert value == pytest.approx(np.mean(hits))
-
-
 # ----------------------------------------------------------------------------- canonical maps
 
 
@@ -310,47 +281,6 @@ def test_fit_kappa_alignment_beats_every_other_orthogonal_matrix():
     assert np.einsum("ij,nj,ni->", Q, p, g) >= scores.max()
 
 
-def plane_kappa(H: int, W: int, offset_x: float):
-    """Ground-truth kappa of a plane seen in an H x W image whose content is shifted right by
-    ``offset_x`` pixels; every pixel is inside the mask. Returns (3, H, W) and (1, H, W)."""
-    y, x = np.mgrid[0:H, 0:W] + 0.5
-    v = np.stack([(x - offset_x) / 10.0, (y - H / 2) / 10.0, -np.ones((H, W))])
-    return v / np.linalg.norm(v, axis=0), np.ones((1, H, W), dtype=bool)
-
-
-def brute_correspondence(pa, ga, ma, pb, gb, mb, threshold, visible_angle):
-    """Reference of dense_correspondence_accuracy by exhaustive search (unit kappa maps)."""
-    rows, cols = np.nonzero(mb[0])
-    kb_pred, kb_gt = pb[:, rows, cols].T, gb[:, rows, cols].T  # (M_b, 3)
-    correct, counted = 0, 0
-    for i, j in zip(*np.nonzero(ma[0])):
-        pred = np.argmin(np.linalg.norm(kb_pred - pa[:, i, j], axis=1))
-        true = np.argmin(np.linalg.norm(kb_gt - ga[:, i, j], axis=1))
-        if np.degrees(np.arccos(np.clip(kb_gt[true] @ ga[:, i, j], -1, 1))) <= visible_angle:
-            counted += 1
-            correct += math.dist((rows[pred], cols[pred]), (rows[true], cols[true])) <= threshold
-    return correct / counted
-
-
-def test_dense_correspondence_accuracy():
-    gt_a, mask_a = plane_kappa(12, 24, 0.0)
-    gt_b, mask_b = plane_kappa(12, 24, 3.0)  # the same surface three pixels to the right
-    R = rotation(50, [1, 1, 0])
-    pred_a, pred_b = apply(R, gt_a[None])[0], apply(R, gt_b[None])[0]  # any common frame
-    assert dense_correspondence_accuracy(pred_a, gt_a, mask_a, pred_b, gt_b, mask_b, threshold=0.0) == 1.0
-    # b's prediction shifted two more pixels. Column x of a is seen at x + 3 in b (columns
-    # 0..20 of a have an exact match; a tiny visible_angle counts only those) and predicted at
-    # x + 5, clipped to b's last column 23: two pixels off except for columns 19 and 20.
-    shifted_b = apply(R, plane_kappa(12, 24, 5.0)[0][None])[0]
-    args = (pred_a, gt_a, mask_a, shifted_b, gt_b, mask_b)
-    assert dense_correspondence_accuracy(*args, threshold=1.5, visible_angle=1e-3) == pytest.approx(2 / 21)
-    assert dense_correspondence_accuracy(*args, threshold=2.0, visible_angle=1e-3) == 1.0
-    for threshold, visible_angle in [(1.5, 1.0), (2.0, 3.0), (1.0, 15.0)]:
-        expected = brute_correspondence(*args, threshold, visible_angle)
-        got = dense_correspondence_accuracy(*args, threshold=threshold, visible_angle=visible_angle)
-        assert got == pytest.approx(expected)
-
-
 # ----------------------------------------------------------------------------- bad inputs
 
 GOOD = np.random.default_rng(21).normal(size=(10, 3))
@@ -373,17 +303,10 @@ KAPPA, KMASK = random_kappa(1, 4, 4, seed=22)
     (lambda: d_depth(np.ones((3, 3)), np.ones((3, 3)), np.zeros((3, 3), bool)), "mask"),
     (lambda: d_depth(np.full((3, 3), np.nan), np.ones((3, 3)), np.ones((3, 3), bool)), "pred_depth"),
     (lambda: d_depth(np.ones((1, 2, 3, 3)), np.ones((1, 2, 3, 3)), np.ones((1, 2, 3, 3), bool)), "gt_depth"),
-    (lambda: pck(np.zeros((1, 3, 2)), np.zeros((1, 3, 2)), np.ones((1, 3), bool)), "visibility"),
-    (lambda: pck(np.zeros((1, 3, 2)), np.zeros((1, 3, 3)), np.ones((1, 3), bool)), "gt_kp"),
-    (lambda: pck(np.zeros((1, 3, 2)), GOOD[:3, :2][None], np.ones((1, 3), bool), reference=-1.0), "reference"),
     (lambda: canonical_map_error(KAPPA, KAPPA, np.zeros_like(KMASK)), "mask"),
     (lambda: canonical_map_error(KAPPA * 0, KAPPA, KMASK | True), "kappa_pred"),
     (lambda: canonical_map_error(KAPPA, KAPPA[:, :2], KMASK), "kappa_gt"),
     (lambda: canonical_map_error(KAPPA, KAPPA, KMASK, alignment=2 * np.eye(3)), "alignment"),
-    (lambda: dense_correspondence_accuracy(KAPPA[0], KAPPA[0], KMASK[0], KAPPA[0], KAPPA[0], KMASK[0, :, :2],
-                                           1.0), "mask_b"),
-    (lambda: dense_correspondence_accuracy(KAPPA[0], KAPPA[0], KMASK[0], KAPPA[0], KAPPA[0], KMASK[0],
-                                           -1.0), "threshold"),
 ])
 def test_bad_inputs_raise_naming_the_argument(call, name):
     with pytest.raises(ValueError, match=rf"\b{name}\b"):

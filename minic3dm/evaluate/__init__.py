@@ -7,10 +7,8 @@
 | ``align_for_pcl(pred, gt)`` | the aligned prediction that ``d_pcl`` scores | gt units | Sec. 4 |
 | ``fscore``, ``fscore_curve`` | F-score of aligned clouds at distance thresholds | [0, 1] | Fig. 5 |
 | ``d_depth(pred, gt, mask)`` | mean abs depth error after mean/std matching in the mask | gt units | Sec. 4 |
-| ``pck(pred_kp, gt_kp, vis)`` | fraction of keypoints within 0.1 x object size | [0, 1] | Sec. 4.1 |
 | ``canonical_map_error`` | mean kappa angle after the best orthogonal alignment | degrees | ours |
 | ``fit_kappa_alignment`` | that alignment, fitted once on training images | (3, 3) | ours |
-| ``dense_correspondence_accuracy`` | kappa nearest-neighbour matches within a threshold | [0, 1] | ours |
 | ``texture_errors``, ``mean_colour_errors`` | colour error of C(kappa; beta), of one mean colour | RGB | ours |
 
 The held-out protocol that every benchmark and the demo use (splits, sizes, which metrics,
@@ -41,11 +39,10 @@ ValueError naming the argument.
 """
 from .alignment import ICPSettings, align_for_pcl, d_pcl
 from .baselines import (RigidTeacher, Similarity, c3dm_clouds, c3dm_predictions, fill_missing, gt_cloud,
-                        keypoint_clouds, mean_shape_depth, rigid_teacher, teacher_frame, template_clouds,
+                        mean_shape_depth, rigid_teacher, teacher_frame, template_clouds,
                         template_depth, template_points)
-from .canonical import canonical_map_error, dense_correspondence_accuracy, fit_kappa_alignment
+from .canonical import canonical_map_error, fit_kappa_alignment
 from .depth import d_depth
-from .keypoints import pck
 from .pointclouds import chamfer, fscore, fscore_curve, normalise_gt_points, sample_mesh_points
 from .protocol import PROTOCOL, HeldOut, Protocol, evaluate, own_data_split, synthetic_split, table
 from .texture import mean_colour_errors, texture_errors
@@ -54,11 +51,10 @@ from .user_baselines import (ellipsoid_depth, ellipsoid_points, keypoint_hull_cl
 
 __all__ = [
     "ICPSettings", "align_for_pcl", "canonical_map_error", "chamfer", "d_depth", "d_pcl",
-    "dense_correspondence_accuracy", "fit_kappa_alignment", "fscore", "fscore_curve",
-    "normalise_gt_points", "pck", "sample_mesh_points",
+    "fit_kappa_alignment", "fscore", "fscore_curve", "normalise_gt_points", "sample_mesh_points",
     # baselines (Tables 1-2) and the clouds d_pcl compares
     "RigidTeacher", "Similarity", "c3dm_clouds", "c3dm_predictions", "fill_missing", "gt_cloud",
-    "keypoint_clouds", "mean_shape_depth", "rigid_teacher", "teacher_frame", "template_clouds",
+    "mean_shape_depth", "rigid_teacher", "teacher_frame", "template_clouds",
     "template_depth", "template_points",
     # baselines a user could build without ground truth
     "ellipsoid_depth", "ellipsoid_points", "keypoint_hull_clouds", "keypoint_hull_depth", "keypoint_hull_faces",

@@ -8,8 +8,6 @@ Every function returns per-sample predictions in the formats the metrics take: d
 |---|---|---|---|
 | template (``alpha = 0``) posed by the ground-truth R, t | oracle: true mean shape and pose | ``mean_shape_depth`` | ``template_clouds`` |
 | template posed by C3DM's R, t (teacher frame) | oracle: true mean shape | ``mean_shape_depth(frame=)`` | same cloud: d_pcl is pose-free |
-| teacher mean shape B*_0 (K keypoints) | user | not defined | ``keypoint_clouds(mean_only=True)`` |
-| C3DPO keypoints only (K per image) | user | not defined | ``keypoint_clouds`` |
 | rigid C3DM (D = 0) | user | train with ``rigid_teacher`` | ``c3dm_clouds`` |
 
 A sparse keypoint set has no depth map: a depth map needs a depth at every mask pixel, and
@@ -195,27 +193,6 @@ def template_clouds(category, R: torch.Tensor, n: int, seed: int = 0, frame: Sim
     X = template_points(category, n, seed)
     X = X if frame is None else frame.apply(X)
     return X[None] @ R.transpose(1, 2)
-
-
-def keypoint_clouds(teacher, mean_only: bool = False) -> torch.Tensor:
-    """Sparse C3DPO clouds: the teacher's 3D keypoints of each image (depth maps: not defined).
-
-    Args:
-        teacher: a ``C3DPOResult`` for the evaluated images (``teacher.predict(...)`` on
-            their keypoints), with ``keypoints_3d`` (N, K, 3), ``R`` (N, 3, 3), ``basis``.
-        mean_only: False: ``R (B_0 + sum_d alpha_d B_d) + t`` per image (the keypoints-only
-            baseline); True: the mean shape ``R B_0`` (the teacher's mean-shape baseline).
-
-    Returns:
-        (N, K, 3) float32, camera frame (orthographic: ``t_z = 0``).
-    """
-    if mean_only:
-        B0 = torch.as_tensor(teacher.basis)[0].detach().float().cpu()  # (K, 3)
-        return B0[None] @ _rotations(teacher.R, "teacher.R").transpose(1, 2)
-    X = torch.as_tensor(teacher.keypoints_3d).detach().float().cpu()
-    if X.dim() != 3 or X.shape[-1] != 3:
-        raise ValueError(f"teacher.keypoints_3d must have shape (N, K, 3), got {tuple(X.shape)}")
-    return X
 
 
 @dataclass
