@@ -275,6 +275,16 @@ def test_perspective_translation_recovers_t_exactly():
     torch.testing.assert_close(G.perspective_translation(X_rot, rays, w2, damping=0.0), t, atol=1e-8, rtol=0)
 
 
+def test_perspective_translation_with_a_precomputed_normal_matrix_is_the_same_solve():
+    # C3DPO's refinement computes the left side of Eq. (17) once per frame: the same t, bit for bit.
+    X_rot, t, w = _scene()
+    rays = G.pixel_rays(G.project_perspective(X_rot + t[:, None], K_HAND), K_HAND)
+    normal = G.perspective_normal_matrix(rays, w)
+    assert torch.equal(G.perspective_translation(X_rot, rays, w, normal=normal), G.perspective_translation(X_rot, rays, w))
+    torch.testing.assert_close(G.perspective_translation(X_rot, rays, w, normal=G.perspective_normal_matrix(rays, w, 0.0)),
+                               t, atol=1e-8, rtol=0)
+
+
 def test_perspective_translation_single_point_is_guarded():
     X_rot, t, _ = _scene()
     rays = X_rot + t[:, None]

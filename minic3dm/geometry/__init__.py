@@ -31,10 +31,12 @@ from minic3dm.geometry.cameras import (CAMERA_MODELS, default_intrinsics, pixel_
 from minic3dm.geometry.penalties import pseudo_huber
 from minic3dm.geometry.rotations import (matrix_to_rotation_6d, random_rotations, rotation_6d_to_matrix, rotation_angle,
                                          rotation_distance, rotation_pseudo_huber, so3_exp, so3_log)
-from minic3dm.geometry.translations import orthographic_translation, perspective_translation, ray_distance
+from minic3dm.geometry.translations import (orthographic_translation, perspective_normal_matrix,
+                                           perspective_translation, ray_distance)
 
 __all__ = [
-    "CAMERA_MODELS", "default_intrinsics", "matrix_to_rotation_6d", "orthographic_translation", "perspective_translation", "pixel_rays",
+    "CAMERA_MODELS", "default_intrinsics", "matrix_to_rotation_6d", "orthographic_translation",
+    "perspective_normal_matrix", "perspective_translation", "pixel_rays",
     "procrustes", "project", "project_orthographic", "project_perspective", "pseudo_huber", "random_rotations",
     "ray_distance", "rotation_6d_to_matrix", "rotation_angle", "rotation_distance", "rotation_pseudo_huber", "so3_exp", "so3_log",
     "unproject_orthographic",

@@ -34,7 +34,8 @@ def orthographic_translation(X_rot: torch.Tensor, y: torch.Tensor, weights: torc
 
 
 def perspective_translation(X_rot: torch.Tensor, rays: torch.Tensor, weights: torch.Tensor,
-                            damping: float = 1e-6, *, check: bool = True) -> torch.Tensor:
+                            damping: float = 1e-6, *, check: bool = True,
+                            normal: torch.Tensor | None = None) -> torch.Tensor:
     """App. C Eq. (17) with visibility weights: the translation minimising the ray loss (16).
 
     ``t* = [sum_k w_k (I - Gamma_k)]^-1 [sum_k w_k (Gamma_k - I) X_rot_k]``, Gamma_k = r_k r_k^T.
@@ -53,6 +54,8 @@ def perspective_translation(X_rot: torch.Tensor, rays: torch.Tensor, weights: to
         damping: relative Tikhonov weight, >= 0.
         check: validate the arguments (named errors); False for callers that vouch for them
             (``geometry``'s module docstring).
+        normal: the (B, 3, 3) matrix ``perspective_normal_matrix(rays, weights, damping)``, for a
+            caller that solves for many shapes on the same rays (None: computed here).
 
     Returns:
         (B, 3) translations t such that ``X_rot + t`` lies closest to the rays.
@@ -62,12 +65,28 @@ def perspective_translation(X_rot: torch.Tensor, rays: torch.Tensor, weights: to
         if not (isinstance(damping, (int, float)) and damping >= 0 and math.isfinite(damping)):
             raise ValueError(f"damping must be a finite float >= 0, got {damping!r}")
     w = check_point_weights(weights, *X_rot.shape[:2], X_rot) if check else weights.to(X_rot.dtype)
-    eye = torch.eye(3, dtype=X_rot.dtype, device=X_rot.device)
-    I_minus_Gamma = eye - rays[..., :, None] * rays[..., None, :]  # (B, N, 3, 3)
-    A = (w[..., None, None] * I_minus_Gamma).sum(1)  # (B, 3, 3)
+    if normal is None:
+        normal = perspective_normal_matrix(rays, w, damping)
     b = -(w[..., None] * ray_distance(X_rot, rays, check=False)).sum(1)  # (Gamma_k - I) X_k = -(ray residual)
-    lam = damping * w.sum(1)  # (B,)
-    return torch.linalg.solve(A + lam[:, None, None] * eye, b)
+    return torch.linalg.solve(normal, b)
+
+
+def perspective_normal_matrix(rays: torch.Tensor, weights: torch.Tensor, damping: float = 1e-6) -> torch.Tensor:
+    """The left side of Eq. (17), damped: ``sum_k w_k (I - Gamma_k) + lambda I`` (``perspective_translation``).
+
+    It depends on the rays alone, not on the shape: C3DPO's refinement computes it once per frame.
+
+    Args:
+        rays: (B, N, 3) unit rays; weights: (B, N) float visibility; damping: as ``perspective_translation``.
+
+    Returns:
+        (B, 3, 3).
+    """
+    eye = torch.eye(3, dtype=rays.dtype, device=rays.device)
+    I_minus_Gamma = eye - rays[..., :, None] * rays[..., None, :]  # (B, N, 3, 3)
+    A = (weights[..., None, None] * I_minus_Gamma).sum(1)  # (B, 3, 3)
+    lam = damping * weights.sum(1)  # (B,)
+    return A + lam[:, None, None] * eye
 
 
 def ray_distance(X_cam: torch.Tensor, rays: torch.Tensor, *, check: bool = True) -> torch.Tensor:

@@ -100,7 +100,7 @@ def translation(X_rot: torch.Tensor, q: torch.Tensor, visibility: torch.Tensor, 
 
 def reprojection_loss(X: torch.Tensor, R: torch.Tensor, q: torch.Tensor, visibility: torch.Tensor,
                       perspective: bool, eps: float) -> torch.Tensor:
-    """C3DPO Eq. (4) (orthographic) or App. C Eq. (16) (perspective), per frame.
+    """C3DPO Eq. (4) (orthographic) or App. C Eq. (16) (perspective, ``ray_loss``), per frame.
 
     Args:
         X: (B, K, 3) canonical shapes; R: (B, 3, 3) rotations.
@@ -110,17 +110,36 @@ def reprojection_loss(X: torch.Tensor, R: torch.Tensor, q: torch.Tensor, visibil
     Returns:
         (B,) the mean penalty over the visible keypoints of each frame.
     """
+    if perspective:
+        return ray_loss(X, R, rays_from_normalised(q), visibility, eps)
     X_rot = X @ R.transpose(1, 2)  # (B, K, 3)
     t = translation(X_rot, q, visibility, perspective)  # (B, 3)
-    if perspective:
-        radius = (X - X.mean(1, keepdim=True)).pow(2).sum(-1).mean(-1).sqrt()[:, None]  # (B, 1)
-        X_cam = X_rot + t[:, None]  # (B, K, 3)
-        z_c = X_cam[..., 2].mean(1, keepdim=True).clamp_min(MIN_DEPTH * radius)  # (B, 1)
-        residual = ray_distance(X_cam, rays_from_normalised(q), check=False) / z_c[..., None]
-        penalty = pseudo_huber(residual, eps, check=False) + torch.relu(MIN_DEPTH - X_cam[..., 2] / radius)  # (B, K)
-    else:
-        residual = X_rot[..., :2] + t[:, None, :2] - q  # (B, K, 2)
-        penalty = pseudo_huber(residual, eps, check=False)  # (B, K)
+    residual = X_rot[..., :2] + t[:, None, :2] - q  # (B, K, 2)
+    penalty = pseudo_huber(residual, eps, check=False)  # (B, K)
+    return (visibility * penalty).sum(1) / visibility.sum(1)
+
+
+def ray_loss(X: torch.Tensor, R: torch.Tensor, rays: torch.Tensor, visibility: torch.Tensor, eps: float,
+             normal: torch.Tensor | None = None) -> torch.Tensor:
+    """App. C Eq. (16) per frame, divided by the centroid's depth, with the cheirality hinge.
+
+    Args:
+        X: (B, K, 3) canonical shapes; R: (B, 3, 3) rotations.
+        rays: (B, K, 3) unit rays (``rays_from_normalised``); visibility: (B, K) float.
+        eps: the pseudo-Huber threshold.
+        normal: (B, 3, 3) ``geometry.perspective_normal_matrix`` of the rays, which the
+            refinement computes once per frame (None: computed here).
+
+    Returns:
+        (B,) the mean penalty over the visible keypoints of each frame.
+    """
+    X_rot = X @ R.transpose(1, 2)  # (B, K, 3)
+    t = perspective_translation(X_rot, rays, visibility, check=False, normal=normal)  # (B, 3)
+    radius = (X - X.mean(1, keepdim=True)).pow(2).sum(-1).mean(-1).sqrt()[:, None]  # (B, 1)
+    X_cam = X_rot + t[:, None]  # (B, K, 3)
+    z_c = X_cam[..., 2].mean(1, keepdim=True).clamp_min(MIN_DEPTH * radius)  # (B, 1)
+    residual = ray_distance(X_cam, rays, check=False) / z_c[..., None]
+    penalty = pseudo_huber(residual, eps, check=False) + torch.relu(MIN_DEPTH - X_cam[..., 2] / radius)  # (B, K)
     return (visibility * penalty).sum(1) / visibility.sum(1)
 
 

@@ -10,8 +10,9 @@ from dataclasses import dataclass
 
 import torch
 
-from minic3dm.geometry import pixel_rays
+from minic3dm.geometry import perspective_normal_matrix, pixel_rays
 
+from .c3dpo_losses import rays_from_normalised
 from .factorization import validate_keypoints
 
 
@@ -21,7 +22,9 @@ class Views:
 
     q (N, K, 2) normalised points (0 where invisible), w (N, K) float visibility, and what
     maps back to output units: orthographic ``centre`` (N, 2) and ``scale``; perspective the
-    ``intrinsics``."""
+    ``intrinsics``, and what the refinement's loss reads at every step but depends on the
+    keypoints only: the unit ``rays`` (N, K, 3) and the ``normal`` matrices (N, 3, 3) of the
+    translation solve (``geometry.perspective_normal_matrix``)."""
 
     q: torch.Tensor
     w: torch.Tensor
@@ -29,6 +32,8 @@ class Views:
     centre: torch.Tensor | None = None
     scale: float = 1.0
     intrinsics: torch.Tensor | None = None
+    rays: torch.Tensor | None = None
+    normal: torch.Tensor | None = None
 
 
 def prepare_views(keypoints, visibility, camera, device, scale: float | None = None) -> Views:
@@ -60,4 +65,5 @@ def prepare_views(keypoints, visibility, camera, device, scale: float | None = N
     if (rays[..., 2] <= 0).any():
         raise ValueError("camera intrinsics must map pixels to rays in front of the camera (K[2, 2] > 0).")
     q = rays[..., :2] / rays[..., 2:] * w[..., None]  # calibrated image coordinates
-    return Views(q, w, perspective=True, intrinsics=Kmat)
+    unit = rays_from_normalised(q)  # (N, K, 3)
+    return Views(q, w, perspective=True, intrinsics=Kmat, rays=unit, normal=perspective_normal_matrix(unit, w))
