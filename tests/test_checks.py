@@ -530,8 +530,63 @@ def ray_unit_less(X, R, masks, K, eps=0.05):
     return losses.ProjectionLoss(((per_pixel * w).sum(1) / w.sum(1)).mean(), t)
 
 
+def _outside(folder, *, blind=False, closed=False, nan_inside=False, order=sorted, size=None, suffix="", base=0):
+    """outside_keypoints written out, with one typical mistake switched on."""
+    import numpy as np
+    from PIL import Image
+    names = order([p.stem for p in (folder / "images").glob("*.png")])
+    with np.load(folder / "annotations.npz") as a:
+        kp, vis = a["keypoints"], a["visibility"]
+    found = []
+    for n, name in enumerate(names):
+        with Image.open(folder / "images" / f"{name}.png") as image:
+            W, H = image.size if size is None else (size, size)
+        x, y = kp[n, :, 0], kp[n, :, 1]
+        with np.errstate(invalid="ignore"):
+            outside = ((x < 0) | (x > W) | (y < 0) | (y > H)) if closed else ((x < 0) | (x >= W) | (y < 0) | (y >= H))
+        if not nan_inside:
+            outside |= np.isnan(x) | np.isnan(y)
+        found += [(name + suffix, int(k) + base) for k in np.flatnonzero(outside if blind else outside & vis[n])]
+    return found
+
+
+def outside_own(folder):  # a correct alternative, returning a generator of numpy-int pairs in reverse order
+    import numpy as np
+    return reversed([(name, np.int64(k)) for name, k in _outside(folder)])
+
+
+def outside_invisible_too(folder):
+    return _outside(folder, blind=True)
+
+
+def outside_closed_edge(folder):
+    return _outside(folder, closed=True)
+
+
+def outside_nan_inside(folder):
+    return _outside(folder, nan_inside=True)
+
+
+def outside_natural_order(folder):
+    from minic3dm.checks.folders import _natural
+    return _outside(folder, order=lambda names: sorted(names, key=_natural))
+
+
+def outside_size_written_in(folder):
+    return _outside(folder, size=32)
+
+
+def outside_png_names(folder):
+    return _outside(folder, suffix=".png")
+
+
+def outside_from_one(folder):
+    return _outside(folder, base=1)
+
+
 CORRECT_ALTERNATIVES = [("pseudo_huber", huber_naive), ("chamfer", chamfer_cdist), ("procrustes", procrustes_batched), ("prior_loss", prior_own),
-                        ("mask_loss", mask_own), ("ray_projection_loss", ray_own)]
+                        ("mask_loss", mask_own), ("ray_projection_loss", ray_own),
+                        ("outside_keypoints", outside_own)]
 
 
 @pytest.mark.parametrize("exercise, fn", CORRECT_ALTERNATIVES, ids=[f.__name__ for _, f in CORRECT_ALTERNATIVES])
@@ -581,6 +636,13 @@ MISTAKES = [
     ("ray_projection_loss", ray_along, "ALONG the ray"),
     ("ray_projection_loss", ray_no_mask, "forgot the mask"),
     ("ray_projection_loss", ray_unit_less, "rays not normalised"),
+    ("outside_keypoints", outside_invisible_too, "invisible keypoints reported"),
+    ("outside_keypoints", outside_closed_edge, "x = W (or y = H) is outside"),
+    ("outside_keypoints", outside_nan_inside, "at NaN is outside"),
+    ("outside_keypoints", outside_natural_order, "img10 comes before img2"),
+    ("outside_keypoints", outside_size_written_in, "read W and H from the images"),
+    ("outside_keypoints", outside_png_names, "without '.png'"),
+    ("outside_keypoints", outside_from_one, "indices start at 0"),
 ]
 
 
@@ -637,3 +699,23 @@ def test_a_dropped_argument_names_the_signature_to_keep():
 def test_every_optional_argument_of_the_issue_is_tested():
     assert {e for e, _, _ in OPTIONAL_ARGUMENTS} == {"pseudo_huber", "perspective_translation", "reprojection_loss",
                                                      "ray_projection_loss", "prior_loss", "mask_loss", "d_depth"}
+
+
+# ----------------------------------------------------------------------------- the folders of outside_keypoints
+
+
+def test_the_folders_of_outside_keypoints_are_what_the_loader_says(tmp_path):
+    """The clean folder loads; each planted one is refused at its first planted keypoint (rows in sorted order)."""
+    from minic3dm.checks.folders import _outside, folders
+    from minic3dm.userdata import UserDataError, load_user_dataset
+    cases = folders(tmp_path)
+    assert [len(expected) for _, _, expected, _ in cases] == [0, 5, 3]
+    for case, folder, expected, arrays in cases:
+        assert _outside(arrays) == expected, case
+        if not expected:
+            assert len(load_user_dataset(folder)) == len(arrays["names"])
+            continue
+        with pytest.raises(UserDataError) as error:
+            load_user_dataset(folder)
+        name, k = expected[0]
+        assert f"visible keypoint {k} of image {name!r}" in str(error.value), (case, str(error.value))

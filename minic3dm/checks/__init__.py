@@ -6,7 +6,8 @@ and edge cases, and compares the outputs. A correct answer prints one line,
 input, the expected and the obtained value and, when the answer is what a typical mistake
 gives, the likely cause; a stub that raises ``NotImplementedError`` lets it through (the
 exercise is "not attempted"). The student's function has the library function's signature,
-except for ``rigid_factorization`` and ``procrustes`` (see ``checks.factorization``); its
+except for ``rigid_factorization`` and ``procrustes`` (see ``checks.factorization``) and
+``outside_keypoints``, which has no library counterpart (``checks.folders``); its
 optional arguments are tested whatever the student's signature says. A solution that calls the
 library function it replaces (``REPLACES``), under any name, is refused.
 
@@ -22,12 +23,13 @@ library function it replaces (``REPLACES``), under any name, is refused.
 | emb_align_loss | 07 | ``losses`` | ``maps`` |
 | mask_loss | 07 | ``losses.mask_loss`` | ``c3dm_losses`` |
 | chamfer, d_depth | 08 | ``evaluate`` | ``metrics`` |
+| outside_keypoints | 09 | ``userdata`` (its folder layout) | ``folders`` |
 """
 from __future__ import annotations
 
 from typing import Callable
 
-from minic3dm.checks import c3dm_losses, factorization, maps, metrics, projection, rotations
+from minic3dm.checks import c3dm_losses, factorization, folders, maps, metrics, projection, rotations
 from minic3dm.checks._harness import CheckFailed, refusing
 
 #: Exercise id -> checker, in course order. A checker takes the student's function, raises
@@ -51,6 +53,7 @@ EXERCISES: dict[str, Callable[[Callable], str]] = {
     "mask_loss": c3dm_losses.check_mask_loss,
     "chamfer": metrics.check_chamfer,
     "d_depth": metrics.check_d_depth,
+    "outside_keypoints": folders.check_outside_keypoints,
 }
 
 #: Exercise id -> the library functions it asks the student to write, by dotted name. During the
@@ -78,6 +81,7 @@ REPLACES: dict[str, tuple[str, ...]] = {
     "mask_loss": ("minic3dm.losses.mask_loss",),
     "chamfer": ("minic3dm.evaluate.chamfer",),
     "d_depth": ("minic3dm.evaluate.d_depth", "minic3dm.evaluate.depth._normalised_error"),
+    "outside_keypoints": (),  # no library function lists them (load_user_dataset stops at the first)
 }
 
 
