@@ -15,7 +15,7 @@ a *design frame* (the frame they were modelled in) and normalised here so that t
 (``alpha = 0``, rest pose) has zero vertex mean and unit RMS radius.
 
 Built-in categories: ``data_synth.builtin`` (``get_category(name)`` with ``name`` in
-``CATEGORIES``), built on this module; your own closed mesh: ``Category.from_mesh``.
+``CATEGORIES``), built on this module; your own mesh: ``Category.from_mesh`` (``data_synth.meshes``).
 """
 from __future__ import annotations
 
@@ -28,7 +28,9 @@ import torch
 import trimesh
 
 from data_synth.cameras import CAMERA_MODELS, Camera
-from data_synth.shapes import Map, normalize, ray_triangle
+from data_synth.meshes import (DEFAULT_KEYPOINTS, as_trimesh, check_mesh, farthest_point_keypoints, fitted_camera,
+                               radial_hull)
+from data_synth.shapes import Map, locate_on_sphere, normalize
 from data_synth.textures import pattern_texture
 from data_synth.viewpoints import Viewpoint
 
@@ -143,7 +145,7 @@ class Category:
         self._pivots = [(torch.tensor(p.pivot, dtype=torch.float64) - self._centre) / self._scale
                         for p in self.parts]
         self._axes = [normalize(torch.tensor(p.axis, dtype=torch.float64)) for p in self.parts]
-        self.keypoint_faces, self.keypoint_bary = _locate_on_sphere(self.keypoint_kappa, kappa, self.faces)
+        self.keypoint_faces, self.keypoint_bary = locate_on_sphere(self.keypoint_kappa, kappa, self.faces)
 
     # --- the shape model --------------------------------------------------------------------
     def X0(self, kappa: torch.Tensor) -> torch.Tensor:
@@ -223,47 +225,67 @@ class Category:
 
     # --- a user's mesh ----------------------------------------------------------------------
     @classmethod
-    def from_mesh(cls, mesh: trimesh.Trimesh, keypoints: dict | None = None,
+    def from_mesh(cls, mesh: trimesh.Trimesh, keypoints: dict | int | None = None,
                   camera: str | Camera = "perspective", viewpoint: Viewpoint | None = None,
-                  name: str = "mesh") -> "Category":
-        """Turns a closed (watertight) mesh into a rigid category (no deformation fields).
+                  name: str = "mesh", centre=None) -> "Category":
+        """Turns a triangle mesh into a rigid category (no deformation fields).
 
-        Spherical parameterisation: ``X0(kappa)`` is the *farthest* intersection of the ray from
-        the mesh's volume centroid in direction ``kappa`` with the mesh. This is one-to-one
-        exactly when the mesh is star-shaped about its centroid (every such ray crosses the
-        surface once: convex shapes, and most blobby ones). Otherwise the rendered surface is
-        the mesh's *radial hull*: concavities hidden from the centroid are bridged over, and
-        parts whose rays re-enter the mesh lose their inner faces.
+        Any mesh that surrounds a point works: closed or open, one part or many (a
+        ``trimesh.Scene`` is merged). The rendered shape is the mesh's *radial hull*
+        (``data_synth.meshes``): ``X0(kappa)`` is the farthest crossing of the ray from the centre
+        in direction ``kappa`` with any triangle, and rays through holes are capped smoothly. It is
+        the mesh itself exactly when the mesh is star-shaped about the centre (convex shapes, most
+        blobby ones); otherwise whatever a ray meets before its last crossing is lost: a cup's
+        inside, a through-hole, the inner faces of overlapping parts, a limb's side hidden from
+        the centre (``meshes.hull_loss`` measures it).
 
         Args:
-            mesh: a watertight ``trimesh.Trimesh``.
-            keypoints: optional ``{name: (3,) point}`` in mesh coordinates; a keypoint's
-                ``kappa`` is the direction from the centroid to the point, so a point must
-                be finite and away from the centroid.
-            camera: ``"perspective"``, ``"orthographic"`` or a ``Camera``.
+            mesh: a ``trimesh.Trimesh`` (load files with ``trimesh.load(path, process=False)``).
+            keypoints: ``{name: (3,) point}`` in mesh coordinates (a keypoint's ``kappa`` is the
+                direction from the centre to the point, so a point must be finite and away from
+                the centre); an int ``K``: ``K`` well-spread points of the radial hull
+                (``meshes.farthest_point_keypoints``); None: ``meshes.DEFAULT_KEYPOINTS`` of them.
+            camera: ``"perspective"`` or ``"orthographic"`` (the default camera of that model,
+                moved back to fit the shape: ``meshes.fitted_camera``), or a ``Camera`` (as is).
             viewpoint: defaults to full azimuth, elevation in [-10, 30] degrees.
             name: the category name.
+            centre: (3,) the point rays are cast from, in mesh coordinates; None:
+                ``meshes.radial_hull`` picks it (the volume centroid of a closed mesh, else the
+                surface's; the largest part's if rays from there miss).
+
+        Raises:
+            MeshError: a mesh that cannot work (empty, non-finite, flat, or parts that do not
+                surround the centre); the message says what to do.
         """
-        if not isinstance(mesh, trimesh.Trimesh):
-            raise ValueError(f"mesh must be a trimesh.Trimesh, got {type(mesh).__name__}.")
-        if not mesh.is_watertight:
-            raise ValueError("mesh must be watertight (closed, every edge shared by two faces); "
-                             "try trimesh.repair.fill_holes(mesh) first.")
-        centroid = torch.tensor(np.asarray(mesh.center_mass), dtype=torch.float64)
-        triangles = torch.tensor(np.asarray(mesh.triangles), dtype=torch.float64) - centroid
-
-        def template(kappa: torch.Tensor) -> torch.Tensor:
-            return centroid + kappa * farthest_hits(triangles, kappa)[..., None]
-
-        kp = _mesh_keypoints(keypoints, centroid, float(triangles.pow(2).sum(-1).mean().sqrt()))
-        names = tuple(keypoints) if keypoints else ()
-        return cls(name=name, template=template, camera=default_camera(camera),
-                   viewpoint=viewpoint or Viewpoint(elevation=(-10.0, 30.0)),
-                   texture=pattern_texture, texture_dim=3, keypoint_names=names, keypoint_kappa=kp)
+        mesh = as_trimesh(mesh)
+        check_mesh(mesh)
+        if centre is not None:
+            centre = torch.as_tensor(np.asarray(centre, dtype=np.float64))
+            if tuple(centre.shape) != (3,) or not torch.isfinite(centre).all():
+                raise ValueError(f"centre must be a finite (3,) point, got {centre.tolist()}.")
+        kappa, faces = sphere_mesh()
+        template = radial_hull(mesh, kappa, faces, centre)
+        centre = template.centre
+        radius = float(template.triangles.pow(2).sum(-1).mean().sqrt())
+        if isinstance(keypoints, (int, np.integer)) and not isinstance(keypoints, bool) or keypoints is None:
+            K = DEFAULT_KEYPOINTS if keypoints is None else int(keypoints)
+            if not 0 <= K <= kappa.shape[0]:
+                raise ValueError(f"keypoints as a count must be in [0, {kappa.shape[0]}], got {K}.")
+            index = farthest_point_keypoints(template(kappa), K)
+            names, kp = tuple(f"kp{n:02d}" for n in range(K)), kappa[index]
+        else:
+            kp = _mesh_keypoints(keypoints, centre, radius)
+            names = tuple(keypoints) if keypoints else ()
+        category = cls(name=name, template=template, camera=default_camera(camera),
+                       viewpoint=viewpoint or Viewpoint(elevation=(-10.0, 30.0)),
+                       texture=pattern_texture, texture_dim=3, keypoint_names=names, keypoint_kappa=kp)
+        if not isinstance(camera, Camera):
+            category.camera = fitted_camera(category.camera, float(category._X0.norm(dim=-1).max()))
+        return category
 
 
 CENTROID_TOLERANCE = 1e-6
-"""A ``from_mesh`` keypoint closer to the centroid than this fraction of the mesh's RMS radius
+"""A ``from_mesh`` keypoint closer to the centre than this fraction of the mesh's RMS radius
 has no direction, hence no ``kappa``."""
 
 
@@ -272,7 +294,8 @@ def _mesh_keypoints(keypoints: dict | None, centroid: torch.Tensor, radius: floa
     if not keypoints:
         return torch.zeros(0, 3, dtype=torch.float64)
     if not isinstance(keypoints, dict):
-        raise ValueError(f"keypoints must be a dict {{name: (3,) point}}, got {type(keypoints).__name__}.")
+        raise ValueError(f"keypoints must be a dict {{name: (3,) point}} or an int count, got "
+                         f"{type(keypoints).__name__}.")
     points = []
     for name, point in keypoints.items():
         try:
@@ -299,45 +322,6 @@ def default_camera(camera: str | Camera) -> Camera:
     if camera == "orthographic":
         return Camera("orthographic", focal=22.0, image_size=64, distance=4.0)
     raise ValueError(f"camera must be a Camera or one of {CAMERA_MODELS}, got {camera!r}.")
-
-
-def farthest_hits(triangles: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
-    """Distance to the farthest crossing of rays from the origin with triangles.
-
-    Args:
-        triangles: (F, 3, 3) float64 triangle corners.
-        directions: (..., 3) unit ray directions.
-
-    Returns:
-        (...,) distances; ValueError if a ray misses every triangle.
-    """
-    d = directions.reshape(-1, 3).double()
-    out = torch.empty(d.shape[0], dtype=torch.float64)
-    chunk = max(1, 1_000_000 // triangles.shape[0])
-    for s in range(0, d.shape[0], chunk):
-        ray = d[s:s + chunk, None, :]  # (n, 1, 3)
-        hits = ray_triangle(torch.zeros_like(ray), ray, triangles)  # (n, F)
-        out[s:s + chunk] = torch.where(hits.isinf(), torch.full_like(hits, -1.0), hits).max(-1).values
-    if (out <= 0).any():
-        raise ValueError("from_mesh: some rays from the centroid miss the mesh; the centroid must lie "
-                         "inside it (mesh star-shaped about its centroid).")
-    return out.reshape(directions.shape[:-1])
-
-
-def _locate_on_sphere(points: torch.Tensor, kappa: torch.Tensor, faces: torch.Tensor):
-    """Face of the sphere mesh hit by each ray from the centre towards ``points`` (K, 3).
-
-    Returns (K,) face indices and (K, 3) barycentric weights ``b`` (sum 1, >= 0) such that the
-    ray through ``sum_i b_i kappa_{f_i}`` has direction ``points``.
-    """
-    if points.shape[0] == 0:
-        return torch.zeros(0, dtype=torch.int64), torch.zeros(0, 3, dtype=torch.float64)
-    corners = kappa[faces].transpose(1, 2)  # (F, 3, 3), columns are the corners
-    w = torch.linalg.solve(corners[None], points[:, None, :, None]).squeeze(-1)  # (K, F, 3)
-    score = w.min(-1).values  # >= 0 for the face whose cone contains the ray
-    face = score.argmax(-1)  # (K,)
-    w = w[torch.arange(points.shape[0]), face]
-    return face, w / w.sum(-1, keepdim=True)
 
 
 def _as_batch(x: torch.Tensor | None, n: int, name: str) -> torch.Tensor:

@@ -234,3 +234,19 @@ def ray_triangle(origins: torch.Tensor, directions: torch.Tensor, triangles: tor
     eps = 1e-9
     hit = ok & (u >= -eps) & (v >= -eps) & (u + v <= 1.0 + eps) & (s > 0)
     return torch.where(hit, s, torch.full_like(s, float("inf")))
+
+
+def locate_on_sphere(points: torch.Tensor, kappa: torch.Tensor, faces: torch.Tensor):
+    """Face of the sphere mesh hit by each ray from the centre towards ``points`` (K, 3).
+
+    Returns (K,) face indices and (K, 3) barycentric weights ``b`` (sum 1, >= 0) such that the
+    ray through ``sum_i b_i kappa_{f_i}`` has direction ``points``.
+    """
+    if points.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.int64), torch.zeros(0, 3, dtype=torch.float64)
+    corners = kappa[faces].transpose(1, 2)  # (F, 3, 3), columns are the corners
+    w = torch.linalg.solve(corners[None], points[:, None, :, None]).squeeze(-1)  # (K, F, 3)
+    score = w.min(-1).values  # >= 0 for the face whose cone contains the ray
+    face = score.argmax(-1)  # (K,)
+    w = w[torch.arange(points.shape[0]), face]
+    return face, w / w.sum(-1, keepdim=True)

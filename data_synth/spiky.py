@@ -12,7 +12,7 @@ import numpy as np
 import trimesh
 
 from data_synth.cameras import Camera
-from data_synth.categories import Category
+from data_synth.categories import Category, default_camera
 from data_synth.viewpoints import Viewpoint
 
 # Spike directions: the 6 axis directions and 4 of the cube's diagonals, not symmetric as a set,
@@ -49,6 +49,8 @@ def spiky(camera: str = "orthographic") -> Category:
         # spike tip 2.5 units from the centre stays 5.5 units from the camera instead of 1.5,
         # so a view sees about as many keypoints as the orthographic camera does.
         camera = Camera("perspective", focal=140.0, image_size=64, distance=8.0)
+    else:  # the plain default camera, not one fitted to the spikes: the tips may leave the image
+        camera = default_camera(camera)
     return Category.from_mesh(spiky_mesh(), keypoints=keypoints, camera=camera,
                               viewpoint=Viewpoint(azimuth=(-180.0, 180.0), elevation=(-60.0, 60.0)),
-                              name=f"spiky-{camera}")
+                              name=f"spiky-{camera.model}")

@@ -216,14 +216,10 @@ def test_bad_inputs():
         data_synth.get_category("dog")
     with pytest.raises(ValueError, match="camera must be one of"):
         data_synth.get_category("sphere", camera="fisheye")
-    open_mesh = trimesh.creation.icosphere(subdivisions=2)
-    open_mesh.update_faces(np.arange(len(open_mesh.faces)) != 0)
-    with pytest.raises(ValueError, match="watertight"):
-        Category.from_mesh(open_mesh)
     with pytest.raises(ValueError, match="trimesh"):
         Category.from_mesh(np.zeros((4, 3)))
     torus = trimesh.creation.torus(major_radius=1.0, minor_radius=0.3)
-    with pytest.raises(ValueError, match="star-shaped"):
+    with pytest.raises(ValueError, match="do not surround the centre"):
         Category.from_mesh(torus)
     sphere = data_synth.get_category("sphere")
     with pytest.raises(ValueError, match="alpha must have shape"):
