@@ -148,12 +148,20 @@ def prior_by_rotation_distance(basis_map, alpha, R, keypoints, visibility, basis
     return rest + w_R * geometry.rotation_distance(R, R_star).mean()
 
 
+def procrustes_by_numpy_twin(X, Y):
+    import numpy as np
+    from minic3dm.evaluate.alignment import _rigid_procrustes
+    R, t = _rigid_procrustes(X.numpy()[None], Y.numpy()[None], np.full(len(X), 1.0 / len(X)))
+    return torch.from_numpy(R[0]), torch.from_numpy(t[0])
+
+
 ALIASES = [("ray_projection_loss", ray_by_alias, "minic3dm.losses.ray_projection_loss"),
            ("ray_projection_loss", functools.partial(losses.ray_projection_loss), "minic3dm.losses.ray_projection_loss"),
            ("project_orthographic", ortho_by_dispatch, "minic3dm.geometry.project_orthographic"),
            ("d_depth", d_depth_by_kernel, "minic3dm.evaluate.depth._normalised_error"),
            ("prior_loss", prior_by_rotation_distance, "minic3dm.geometry.rotation_distance"),
-           ("deform", nets.deform, "minic3dm.nets.deform")]
+           ("deform", nets.deform, "minic3dm.nets.deform"),
+           ("procrustes", procrustes_by_numpy_twin, "minic3dm.evaluate.alignment._rigid_procrustes")]
 
 
 @pytest.mark.parametrize("exercise, fn, name", ALIASES, ids=[f"{e}-{n}" for e, _, n in ALIASES])

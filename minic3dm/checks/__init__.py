@@ -59,14 +59,14 @@ EXERCISES: dict[str, Callable[[Callable], str]] = {
 #: Exercise id -> the library functions it asks the student to write, by dotted name. During the
 #: check, a call of the student's function that enters one of them (directly, under another name,
 #: or through another library function) is refused (``_harness.refusing``). Each list holds the
-#: function the exercise replaces and the private kernel that does its work, where there is one;
-#: the helpers an exercise builds on (e.g. ``geometry.perspective_translation`` in
+#: function the exercise replaces and the private kernel or twin that does the same work, where
+#: there is one; the helpers an exercise builds on (e.g. ``geometry.perspective_translation`` in
 #: ``ray_projection_loss``) stay allowed.
 REPLACES: dict[str, tuple[str, ...]] = {
     "project_orthographic": ("minic3dm.geometry.project_orthographic",),
     "project_perspective": ("minic3dm.geometry.project_perspective",),
     "rigid_factorization": ("minic3dm.nrsfm.fit_rigid_factorization", "minic3dm.nrsfm.factorization._metric_upgrade"),
-    "procrustes": ("minic3dm.geometry.procrustes",),
+    "procrustes": ("minic3dm.geometry.procrustes", "minic3dm.evaluate.alignment._rigid_procrustes"),  # + numpy twin
     "pseudo_huber": ("minic3dm.geometry.pseudo_huber",),
     "rotation_6d_to_matrix": ("minic3dm.geometry.rotation_6d_to_matrix",),
     "deform": ("minic3dm.nets.deform",),
