@@ -2,7 +2,9 @@
 
 ``preview`` renders a few samples and writes a PNG grid: for each sample its image, mask,
 depth, ``kappa`` as colour ``(kappa + 1) / 2`` and the keypoints over the image (visible: green
-dots, occluded: red crosses). ``generate`` writes a dataset to one ``.npz``.
+dots, occluded: red crosses). ``generate`` writes a dataset to one ``.npz``. Either renders a
+built-in category (``--category``) or your own mesh file (``--mesh``, through
+``Category.from_mesh`` with its default keypoints and camera).
 """
 from __future__ import annotations
 
@@ -19,7 +21,9 @@ import numpy as np  # noqa: E402
 
 from data_synth.builtin import CATEGORIES  # noqa: E402
 from data_synth.dataset import SyntheticDataset, make_dataset  # noqa: E402
+from data_synth.categories import Category  # noqa: E402
 from data_synth.files import replace_atomically  # noqa: E402
+from data_synth.meshes import MESH_SUFFIXES, load_mesh  # noqa: E402
 
 ROWS = ("image", "mask", "depth", "kappa", "keypoints")
 COLUMNS = 8
@@ -95,7 +99,10 @@ def main(argv=None) -> None:
     commands = parser.add_subparsers(dest="command", required=True)
     for name in ("preview", "generate"):
         p = commands.add_parser(name)
-        p.add_argument("--category", required=True, help=f"one of {CATEGORIES}")
+        source = p.add_mutually_exclusive_group(required=True)
+        source.add_argument("--category", help=f"one of {CATEGORIES}")
+        source.add_argument("--mesh", help=f"a mesh file ({', '.join(MESH_SUFFIXES)}): your own rigid category")
+        p.add_argument("--keypoints", type=int, default=None, help="with --mesh: the number of default keypoints")
         p.add_argument("--n", type=int, default=16, help="number of samples")
         p.add_argument("--out", required=True, help="output file (.png for preview, .npz for generate) in an "
                                                     "existing folder")
@@ -110,8 +117,14 @@ def main(argv=None) -> None:
     problem = _output_problem(Path(args.out), ".png" if args.command == "preview" else ".npz")
     if problem:
         parser.error(f"argument --out: {problem}")
+    if args.keypoints is not None and not args.mesh:
+        parser.error("argument --keypoints: only with --mesh")
     try:
-        ds = make_dataset(args.category, args.n, args.seed, image_size=args.image_size,
+        category = args.category
+        if args.mesh:
+            kwargs = {} if args.keypoints is None else {"keypoints": args.keypoints}
+            category = Category.from_mesh(load_mesh(args.mesh), name=Path(args.mesh).stem, **kwargs)
+        ds = make_dataset(category, args.n, args.seed, image_size=args.image_size,
                           n_instances=args.n_instances, keypoint_noise=args.keypoint_noise,
                           keypoint_dropout=args.keypoint_dropout, mask_noise=args.mask_noise,
                           clutter=args.clutter)

@@ -13,11 +13,12 @@ everything a ray from the centre meets *before* its last crossing (inner faces, 
 cup, a through-hole, a limb's hidden side) is bridged over; ``hull_loss`` measures it.
 
 The pieces, each used by ``from_mesh``: ``check_mesh`` (named errors for meshes that cannot
-work), ``mesh_centre``, ``radial_hull`` (``RadialHull``), ``farthest_point_keypoints`` and ``fitted_camera``.
+work) after ``load_mesh``, ``mesh_centre``, ``radial_hull`` (``RadialHull``), ``farthest_point_keypoints`` and ``fitted_camera``.
 """
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -54,6 +55,27 @@ def as_trimesh(mesh) -> trimesh.Trimesh:
         raise ValueError(f"mesh must be a trimesh.Trimesh (e.g. trimesh.load(path, process=False)), "
                          f"got {type(mesh).__name__}.")
     return mesh
+
+
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf")
+
+
+def load_mesh(path) -> trimesh.Trimesh:
+    """Reads a mesh file (``MESH_SUFFIXES``) with its vertex order kept; a scene is merged.
+
+    Raises:
+        MeshError: naming ``path``, if it is missing, of another kind, or unreadable.
+    """
+    path = Path(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MeshError(f"{path}: not a mesh file, expected one of {', '.join(MESH_SUFFIXES)}.")
+    if not path.is_file():
+        raise MeshError(f"{path}: no such file.")
+    try:
+        mesh = trimesh.load(path, process=False)
+    except Exception as error:  # trimesh raises many kinds for a damaged file
+        raise MeshError(f"{path}: cannot be read as a mesh ({type(error).__name__}: {error}).") from None
+    return as_trimesh(mesh)
 
 
 def check_mesh(mesh: trimesh.Trimesh) -> None:

@@ -224,3 +224,22 @@ def test_pyvista_meshes(name):
         assert loss["mesh_to_hull"] > 0.025
     else:
         assert loss["mesh_to_hull"] < 0.025, (name, loss)
+
+
+# ----------------------------------------------------------------------------- files and the preview
+
+
+def test_load_mesh_and_preview_draw_default_keypoints(tmp_path, capsys):
+    from data_synth.__main__ import main
+    from data_synth.meshes import load_mesh
+    path = tmp_path / "boxes.obj"
+    two_boxes().export(path)
+    assert len(load_mesh(path).faces) == 24
+    out = tmp_path / "grid.png"
+    main(["preview", "--mesh", str(path), "--keypoints", "6", "--n", "2", "--image-size", "16", "--out", str(out)])
+    assert out.stat().st_size > 0 and "wrote" in capsys.readouterr().out
+    for bad, message in ((tmp_path / "none.ply", "no such file"), (tmp_path / "grid.png", "not a mesh file")):
+        with pytest.raises(MeshError, match=message):
+            load_mesh(bad)
+    with pytest.raises(SystemExit):
+        main(["preview", "--category", "car", "--keypoints", "6", "--out", str(out)])
