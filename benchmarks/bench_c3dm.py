@@ -46,7 +46,7 @@ from minic3dm import recipes  # noqa: E402
 from minic3dm.evaluate import protocol  # noqa: E402
 from minic3dm.io import write_text  # noqa: E402
 from minic3dm.pools import PoolCache  # noqa: E402
-from minic3dm.train import train_c3dm  # noqa: E402
+from minic3dm.train import fit_c3dm  # noqa: E402
 from results_page import command, commit, provenance, write_section  # noqa: E402  (same folder)
 from workers import pool_map  # noqa: E402
 from ablations import ablated  # noqa: E402  (same folder)
@@ -79,9 +79,9 @@ def run(recipe: recipes.Recipe, train, held: protocol.HeldOut, seed: int, minute
                                  max_steps=None if minutes else recipe.steps, max_minutes=minutes)
     start = time.monotonic()
     source = recipe.fresh_source() if cache is None else cache.source
-    model = train_c3dm(train, held.teacher, config, fresh_source=source, pool_cache=cache)
-    summary = {"seed": seed, "steps": len(model.history), "minutes": (time.monotonic() - start) / 60}
-    rows, _ = protocol.evaluate(model, held)
+    result = fit_c3dm(train, held.teacher, config, fresh_source=source, pool_cache=cache)
+    summary = {"seed": seed, "steps": result.steps, "minutes": (time.monotonic() - start) / 60}
+    rows, _ = protocol.evaluate(result.model, held)
     return summary, rows
 
 

@@ -52,7 +52,7 @@ from minic3dm.evaluate import protocol as P  # noqa: E402
 from minic3dm.io import save_figure, write_text  # noqa: E402
 from minic3dm.nrsfm import C3DPOConfig  # noqa: E402
 from minic3dm.pools import PoolCache  # noqa: E402
-from minic3dm.train import train_c3dm  # noqa: E402
+from minic3dm.train import fit_c3dm  # noqa: E402
 from results_page import command, commit, provenance, write_section  # noqa: E402
 from workers import pool_map  # noqa: E402
 from ablations import ablated  # noqa: E402
@@ -123,8 +123,8 @@ def train(recipe: recipes.Recipe, teacher, data, seed: int, cache: PoolCache | N
     config = recipe.train_config(data[0], teacher, seed=seed, progress=False)
     start = time.monotonic()
     source = recipe.fresh_source() if cache is None else cache.source
-    model = train_c3dm(data, teacher, config, fresh_source=source, pool_cache=cache)
-    return model, {"steps": len(model.history), "minutes": (time.monotonic() - start) / 60}
+    result = fit_c3dm(data, teacher, config, fresh_source=source, pool_cache=cache)
+    return result.model, {"steps": result.steps, "minutes": (time.monotonic() - start) / 60}
 
 
 def jobs(s: Settings) -> list[tuple]:

@@ -8,7 +8,7 @@ What it does (each step shows a progress bar):
    PATH`` (layout: ``minic3dm.userdata``) and holds out the protocol's share of its instances.
 2. Teacher. Fits C3DPO on the training keypoints (Sec. 3.2) with the recipe's D
    (``minic3dm.recipes``).
-3. C3DM. Trains ``minic3dm.train.train_c3dm`` with the category's recipe, the one the
+3. C3DM. Trains ``minic3dm.train.fit_c3dm`` (``train_c3dm``'s loop) with the category's recipe, the one the
    benchmarks measure (``benchmarks/RESULTS.md``): its loss weights, features, networks and, for
    synthetic data, fresh samples rendered during training, for the recipe's demo budget
    (``Recipe.demo_steps``: a fixed number of steps, so that the same seed gives the same table;
@@ -53,7 +53,7 @@ from minic3dm import recipes, viz
 from minic3dm.cli.options import min_k_batch_problem, output_problem, positive, teacher_config
 from minic3dm.evaluate import protocol
 from minic3dm.io import save_figure, write_ply, write_text
-from minic3dm.train import TrainConfig, train_c3dm
+from minic3dm.train import TrainConfig, fit_c3dm
 from minic3dm.userdata import UserDataError, load_user_dataset
 from minic3dm.validation import check_device
 
@@ -257,7 +257,8 @@ def main(argv=None) -> dict:
           f"recipe {recipe.name or 'OWN_DATA'} (minic3dm.recipes)", flush=True)
     teacher = recipe.fit_teacher(train, args.seed, args.n_basis, teacher_config(args.teacher_steps), progress=True)
     config = train_config(args, recipe, train, teacher)
-    model = train_c3dm(train, teacher, config, fresh_source=recipe.fresh_source(args.image_size))
+    result = fit_c3dm(train, teacher, config, fresh_source=recipe.fresh_source(args.image_size))
+    model = result.model
     rows, outputs = protocol.evaluate(model, protocol.HeldOut(train, test, teacher, category, held_out))
     transfer = texture_learned(rows)
     Q = None if outputs["Q"] is None else torch.from_numpy(outputs["Q"]).float()
@@ -267,7 +268,7 @@ def main(argv=None) -> dict:
     minutes = (time.monotonic() - start) / 60
     fresh = f", fresh pools of {recipe.fresh_pool} every {recipe.fresh_every} steps" if recipe.fresh_pool else ""
     notes = [f"{args.data or args.category}: recipe {recipe.name or 'OWN_DATA'} (minic3dm.recipes), "
-             f"{len(model.history)} training steps{fresh}; held-out set of {len(test)} images; "
+             f"{result.steps} training steps{fresh}; held-out set of {len(test)} images; "
              f"demo wall time {minutes:.1f} min",
              "colour err: mean absolute RGB error of the texture model C(kappa; beta) on the mask, against painting "
              "each image in its own mean colour; " + ("texture_transfer.png shows C's transfers" if transfer else
@@ -275,7 +276,7 @@ def main(argv=None) -> dict:
     if "depth" not in test[0]:
         notes.append("no ground truth (ground_truth.npz) in the data, so no geometry metrics")
     write_text(args.out / "results.md", text + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n")
-    write_text(args.out / "metrics.json", json.dumps({"rows": rows, "steps": len(model.history), "minutes": minutes,
+    write_text(args.out / "metrics.json", json.dumps({"rows": rows, "steps": result.steps, "minutes": minutes,
                                                       "recipe": recipe.name}, indent=2))
     print(text + "\n\n" + "\n".join(f"- {n}" for n in notes))
     print(f"wrote {len(files) + 2} files to {args.out}/")

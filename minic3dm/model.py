@@ -246,7 +246,8 @@ class C3DM(nn.Module):
         config: a ``C3DMConfig``.
 
     Attributes:
-        history: one dict of weighted loss terms per training step (``minic3dm.train``).
+        history: one dict of weighted loss terms per training step, set by ``train_c3dm`` and
+            ``cli.runs.load_model`` (``fit_c3dm`` returns it beside the model instead).
     """
 
     def __init__(self, config: C3DMConfig):
@@ -264,7 +265,7 @@ class C3DM(nn.Module):
         self.C = TextureMLP(config.D_beta, config.mlp_hidden)
         # Built last, so that the other layers draw the same initial weights with or without it.
         self.beta_colour = nn.Linear(3, config.D_beta) if config.beta_colour else None
-        self.history: list[dict[str, float]] = []  # per-step loss terms, filled by minic3dm.train
+        self.history: list[dict[str, float]] = []  # per-step loss terms of the run that trained it
 
     @property
     def dtype(self) -> torch.dtype:

@@ -17,7 +17,7 @@ from typing import Callable, Sequence
 
 import torch
 
-from minic3dm.sampling import BatchSampler, check_samples, instance_ids, inverse_propensity_weights
+from minic3dm.sampling import BatchSampler, check_samples, collate, instance_ids, inverse_propensity_weights
 from minic3dm.teacher import lift
 
 FRESH_SEED_BASE = 10**9
@@ -57,6 +57,12 @@ class TrainingPool:
                    else torch.ones(len(samples), dtype=torch.float64))
         self.ids = instance_ids(samples)
         self.sampler = BatchSampler(weights, self.ids, batch_size, seed)
+
+    def batch(self, indices: torch.Tensor, device: torch.device, dtype: torch.dtype = torch.float32) -> dict:
+        """The collated batch of ``samples[indices]`` with its teacher targets and min-k pairs
+        (``sampling.collate``: ``alpha_star``, ``R_star``, ``allowed``)."""
+        return collate(self.samples, indices, device, dtype, alpha_star=self.alpha_star, R_star=self.R_star,
+                       ids=self.ids)
 
 
 def fresh_seed(run_seed: int, refresh: int) -> int:

@@ -246,15 +246,27 @@ def check_samples(samples: Sequence[dict], name: str = "dataset") -> None:
 
 
 def collate(samples: Sequence[dict], indices: torch.Tensor, device: torch.device,
-            dtype: torch.dtype = torch.float32) -> dict:
+            dtype: torch.dtype = torch.float32, *, alpha_star: torch.Tensor | None = None,
+            R_star: torch.Tensor | None = None, ids: torch.Tensor | None = None) -> dict:
     """The batch of ``samples[indices]``: the tensors the loop needs, stacked, on ``device``,
-    the images, keypoints and intrinsics in ``dtype`` (the masks and visibilities stay bool)."""
+    the images, keypoints and intrinsics in ``dtype`` (the masks and visibilities stay bool).
+
+    With the pool's teacher targets ``alpha_star`` (N, D) and ``R_star`` (N, 3, 3) the batch
+    holds its rows of them too (in ``dtype``), and with the pool's instance ``ids`` (N,) the
+    ``(B, B)`` ``"allowed"`` pairs of the min-k loss (``allowed_pairs``): everything
+    ``train.loss_terms`` reads besides the model's output (``TrainingPool.batch``).
+    """
     rows = [samples[int(i)] for i in indices]
     batch = {k: torch.stack([r[k] for r in rows]).to(device)
              for k in ("image", "mask", "keypoints", "keypoint_visibility", "intrinsics")}
     for k in ("image", "keypoints", "intrinsics"):
         batch[k] = batch[k].to(dtype)
     batch["camera"] = rows[0]["camera"]
+    for name, targets in (("alpha_star", alpha_star), ("R_star", R_star)):
+        if targets is not None:
+            batch[name] = targets[indices].to(device, dtype)
+    if ids is not None:
+        batch["allowed"] = allowed_pairs(ids[indices]).to(device)
     return batch
 
 

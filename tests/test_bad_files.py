@@ -331,7 +331,7 @@ def test_an_unwritable_checkpoint_path_fails_before_the_first_step(car, tmp_path
     def no_step(*args, **kwargs):
         raise AssertionError("a training step ran before the checkpoint path was checked")
 
-    monkeypatch.setattr(train_module, "loss_terms", no_step)
+    monkeypatch.setattr(train_module, "step_terms", no_step)
     with pytest.raises(CheckpointError) as error:
         train_c3dm(car.data, car.teacher, tiny_config(car.data, car.D, checkpoint_path=str(path)))
     assert "checkpoint_path" in str(error.value) and str(path) in str(error.value), str(error.value)

@@ -20,7 +20,8 @@ from minic3dm.pools import FreshPools, PoolCache, fresh_pool, fresh_seed, synthe
 from minic3dm.sampling import (BatchSampler, allowed_pairs, azimuths, check_samples, collate,
                                inverse_propensity_weights, up_axis)
 from minic3dm.checkpoint import load_checkpoint
-from minic3dm.train import TrainConfig, default_model_config, loss_terms, train_c3dm
+from minic3dm.pools import TrainingPool
+from minic3dm.train import TrainConfig, TrainResult, default_model_config, fit_c3dm, loss_terms, lr_at, train_c3dm
 
 TINY = dict(widths=(8, 16, 16, 16), fused_channels=8, head_hidden=16, mlp_hidden=16, D_beta=4)
 
@@ -154,6 +155,41 @@ def test_the_car_setting_trains_its_context_layers_and_resumes_exactly(car, tmp_
     train_c3dm(car.data, car.teacher, config(2, tmp_path / "b.pt"))
     resumed = train_c3dm(car.data, car.teacher, config(4, tmp_path / "b.pt"))
     assert resumed.history == straight.history
+
+
+def test_fit_c3dm_returns_the_model_and_its_log_beside_it(car):
+    """``fit_c3dm`` is ``train_c3dm``'s loop: the same weights, its log beside the model (the
+    step count is the log's length), and ``train_c3dm``'s ``model.history`` is that log."""
+    config = tiny_config(car.data, 5, max_steps=3)
+    result = fit_c3dm(car.data, car.teacher, config)
+    model = train_c3dm(car.data, car.teacher, config)
+    assert isinstance(result, TrainResult) and result.steps == 3 and not result.stopped
+    assert result.history == model.history and result.model.history == []
+    for name, value in model.state_dict().items():
+        assert torch.equal(value, result.model.state_dict()[name]), name
+
+
+def test_lr_at_is_the_cosine_of_the_larger_progress():
+    config = TrainConfig(lr=1e-3, max_steps=100, max_minutes=10.0)
+    assert lr_at(config, 0) == pytest.approx(1e-3) and lr_at(config, 100) == pytest.approx(0.0, abs=1e-18)
+    assert lr_at(config, 50) == pytest.approx(5e-4)
+    assert lr_at(config, 0, seconds=300.0) == pytest.approx(5e-4)  # half the minutes: half-way
+    assert lr_at(config, 50, seconds=6000.0) == pytest.approx(0.0, abs=1e-18)  # past the limit: 0, not back up
+    assert lr_at(dataclasses.replace(config, lr_schedule="constant"), 99, 6000.0) == 1e-3
+
+
+def test_a_pool_batch_carries_the_teacher_targets_and_the_min_k_pairs(car):
+    """``TrainingPool.batch`` is ``collate`` plus the rows of alpha*, R* and ``allowed_pairs``:
+    the step's terms from it are those of ``loss_terms`` with the three passed apart."""
+    alpha, R = car.teacher.alpha.float(), car.teacher.R.float()
+    pool = TrainingPool(car.data, alpha, R, batch_size=4, seed=0)
+    idx = torch.tensor([3, 0, 7, 5])
+    batch = pool.batch(idx, torch.device("cpu"))
+    assert torch.equal(batch["alpha_star"], alpha[idx]) and torch.equal(batch["R_star"], R[idx])
+    assert torch.equal(batch["allowed"], allowed_pairs(pool.ids[idx]))
+    plain = collate(car.data, idx, torch.device("cpu"))
+    assert set(batch) - set(plain) == {"alpha_star", "R_star", "allowed"}
+    assert all(torch.equal(plain[k], batch[k]) for k in plain if k != "camera")
 
 
 def test_same_seed_same_numbers_and_resume_continues_exactly(car, tmp_path):

@@ -23,7 +23,7 @@ What one command does (the files: ``minic3dm.cli.runs``):
    (``recipe.fresh_source``), rendered every ``--fresh-every`` steps (``--fresh-pool 0``: the fixed set).
 4. Teacher: C3DPO on the training keypoints (``recipe.fit_teacher``), saved in
    ``RUN/teacher.pt``, or loaded from there.
-5. C3DM: ``train_c3dm`` with ``recipe.train_config`` (``train_config``), checkpointing to
+5. C3DM: ``fit_c3dm`` (the loop of ``train_c3dm``) with ``recipe.train_config`` (``train_config``), checkpointing to
    ``RUN/checkpoint.pt`` every ``--checkpoint-every`` steps and at the end; ``--steps`` counts
    all steps of the run, ``--minutes`` this command's training time. Ctrl-C (or SIGTERM) stops
    after the current step and writes the checkpoint (exit status 130); a second Ctrl-C aborts.
@@ -49,7 +49,7 @@ from minic3dm.checkpoint import CheckpointError, load_checkpoint
 from minic3dm.cli import runs
 from minic3dm.cli.options import min_k_batch_problem, output_problem, positive, teacher_config
 from minic3dm.distributed import Parallel
-from minic3dm.train import TrainConfig, train_c3dm
+from minic3dm.train import TrainConfig, fit_c3dm
 from minic3dm.userdata import UserDataError
 from minic3dm.validation import check_device
 
@@ -270,14 +270,14 @@ def _train(args, parallel: Parallel) -> int:
         return 0
     begin = time.monotonic()
     with _stop_on_signals(parallel):
-        model = train_c3dm(train, teacher, config, fresh_source=recipe.fresh_source(), parallel=parallel)
-    seconds, steps = time.monotonic() - begin, len(model.history) - start
+        result = fit_c3dm(train, teacher, config, fresh_source=recipe.fresh_source(), parallel=parallel)
+    seconds, steps = time.monotonic() - begin, result.steps - start
     if parallel.writer:
-        runs.write_history(out / runs.HISTORY, model.history)
-    say(f"trained steps {start + 1}-{len(model.history)} in {seconds:.1f} s ({seconds / max(steps, 1):.3f} s/step "
+        runs.write_history(out / runs.HISTORY, result.history)
+    say(f"trained steps {start + 1}-{result.steps} in {seconds:.1f} s ({seconds / max(steps, 1):.3f} s/step "
         f"with start-up); wrote {out / runs.CHECKPOINT} and {out / runs.HISTORY}", flush=True)
-    if parallel.stopped and (config.max_steps is None or len(model.history) < config.max_steps):
-        say(f"stopped at step {len(model.history)}: run the same command, or --out {out} --resume, to continue",
+    if result.stopped and (config.max_steps is None or result.steps < config.max_steps):
+        say(f"stopped at step {result.steps}: run the same command, or --out {out} --resume, to continue",
             flush=True)
         return STOPPED
     return 0

@@ -6,7 +6,7 @@ keypoints, supervised by an NR-SFM teacher (the ``fit_c3dpo`` result): per step 
 1. draws a batch of B images (``minic3dm.sampling``: inverse propensity over the teacher's
    azimuth, distinct instances),
 2. runs the model (``C3DM.forward``: kappa, basis, alpha, beta, R, closed-form t),
-3. computes every loss of non-zero weight (``loss_terms``, ``train/terms.py``) and their total
+3. computes every loss of non-zero weight (``step_terms``, ``train/terms.py``) and their total
    (Eq. 19),
 4. takes one optimiser step, logs the weighted terms, and checkpoints every so often.
 
@@ -28,8 +28,12 @@ one trains (``pools.FreshPools``); on a 2-core CPU that hides most of its cost. 
 train on the same pools (ablations: same seed, source and teacher) can share them through
 a ``pools.PoolCache``.
 
-History. ``model.history`` is a list with one dict per step: the weighted value of each term
-(keys of ``losses.TERMS``) and ``"total"``. It is saved in checkpoints, not by ``model.save``.
+The loop. ``fit_c3dm`` is the loop and returns a ``TrainResult``: the model and its log (one dict
+per step: the weighted value of each term, keys of ``losses.TERMS``, and ``"total"``), which
+checkpoints save and ``model.save`` does not. ``train_c3dm`` returns the model alone, the log as
+``model.history`` (the course's form). Per step: the pool of the step (``_Pools``), the
+learning rate (``lr_at``), a batch with its teacher targets (``TrainingPool.batch``), the forward
+pass, ``step_terms``, ``total_loss``, one optimiser step; ``_Run`` holds what a checkpoint saves.
 
 Several processes. ``parallel`` (a ``minic3dm.distributed.Parallel``) runs the loop as one rank
 of a ``torchrun`` job: each rank computes its share of every batch, the model is wrapped in
@@ -63,8 +67,8 @@ from minic3dm.losses import LossWeights, total_loss
 from minic3dm.losses.min_k import batch_problem
 from minic3dm.model import C3DM, C3DMConfig, CameraSpec
 from minic3dm.pools import FreshPools, PoolCache, TrainingPool
-from minic3dm.sampling import allowed_pairs, check_samples, collate
-from minic3dm.train.terms import loss_terms
+from minic3dm.sampling import check_samples
+from minic3dm.train.terms import loss_terms, step_terms
 from minic3dm.validation import check_device, is_int, is_real
 
 
@@ -207,6 +211,166 @@ def _data_facts(dataset: Sequence[dict], D: int, fresh: bool) -> dict:
             "category": meta.get("category") if isinstance(meta, dict) else None}
 
 
+def lr_at(config: TrainConfig, step: int, seconds: float = 0.0) -> float:
+    """The learning rate of step ``step`` (0-based), ``seconds`` into this call's training.
+
+    ``"cosine"``: ``lr * (1 + cos(pi * p)) / 2``, where the run's progress p is the larger of
+    ``step / max_steps`` and ``seconds / (60 max_minutes)`` (at most 1); ``"constant"``: ``lr``.
+    """
+    if config.lr_schedule == "constant":
+        return config.lr
+    done = 0.0 if config.max_steps is None else step / config.max_steps
+    if config.max_minutes is not None:
+        done = max(done, seconds / (60 * config.max_minutes))
+    return config.lr * 0.5 * (1 + math.cos(math.pi * min(done, 1.0)))
+
+
+def _check_teacher(dataset: Sequence[dict], teacher, dtype: torch.dtype, fresh: bool):
+    """The teacher's B* (D+1, K, 3) and, on a fixed dataset, its targets alpha* (N', D) and
+    R* (N', 3, 3) with the N' samples it fitted (a frame the teacher could not fit has no R*
+    to weight it by viewpoint nor to anchor L_pr: it is left out, with a warning).
+
+    Returns:
+        (basis, dataset, alpha_star, R_star); on fresh pools the last two are None.
+    """
+    missing = [name for name in ("basis", "alpha", "R") if not hasattr(teacher, name)]
+    if missing:
+        raise ValueError(f"teacher must be a fitted teacher (fit_teacher or Recipe.fit_teacher: basis, alpha, R), "
+                         f"got {type(teacher).__name__} without {', '.join(missing)}")
+    K = dataset[0]["keypoints"].shape[0]
+    basis = torch.as_tensor(teacher.basis).detach().to(dtype)
+    if basis.dim() != 3 or basis.shape[2] != 3 or basis.shape[1] != K:
+        raise ValueError(f"teacher.basis must have shape (D+1, K, 3) with K = {K} keypoints, got {tuple(basis.shape)}")
+    if not torch.isfinite(basis).all():
+        raise ValueError("teacher.basis must be finite, got NaN or inf")
+    if fresh:
+        return basis, dataset, None, None
+    N, D = len(dataset), basis.shape[0] - 1
+    alpha_star, R_star = (torch.as_tensor(v).detach().to(dtype) for v in (teacher.alpha, teacher.R))
+    if tuple(alpha_star.shape) != (N, D) or tuple(R_star.shape) != (N, 3, 3):
+        raise ValueError(f"teacher.alpha and teacher.R must have shapes ({N}, {D}) and ({N}, 3, 3) (one per "
+                         f"sample), got {tuple(alpha_star.shape)} and {tuple(R_star.shape)}")
+    fitted = getattr(teacher, "fitted", None)
+    if fitted is not None and not bool(torch.as_tensor(fitted).all()):
+        keep = torch.as_tensor(fitted).cpu().nonzero()[:, 0]
+        warnings.warn(f"train_c3dm: {N - len(keep)} of {N} samples have no teacher targets (teacher.fitted is "
+                      f"False: too few visible keypoints) and are left out of training", stacklevel=3)
+        dataset = [dataset[int(i)] for i in keep]
+        alpha_star, R_star = alpha_star[keep], R_star[keep]
+    for name, value in (("teacher.alpha", alpha_star), ("teacher.R", R_star)):
+        if not torch.isfinite(value).all():
+            raise ValueError(f"{name} must be finite for every sample the teacher fitted, got NaN or inf")
+    return basis, dataset, alpha_star, R_star
+
+
+def _check_batch(config: TrainConfig, pool_size: int, fresh: bool, world_size: int) -> None:
+    """The batch fits the pool it is drawn from and, with the min-k loss on, its rule (``batch_problem``)."""
+    problem = batch_problem(config.batch_size, world_size)
+    if problem and config.weights.w_percep:
+        raise ValueError(f"config.batch_size {problem} (or weights.w_percep = 0)")
+    if config.batch_size > pool_size:
+        raise ValueError(f"config.batch_size is {config.batch_size}, more than the {pool_size} samples it is drawn "
+                         f"from ({'config.fresh_pool' if fresh else 'the dataset'}); lower TrainConfig.batch_size")
+
+
+class _Pools:
+    """The pool each step draws from: the dataset's, or fresh pool number ``step // fresh_every``
+    (``FreshPools``, the next one prefetched while it can still be needed); ``refresh`` is the
+    number of the fresh pool in use (-1 before the first)."""
+
+    def __init__(self, config: TrainConfig, dataset, alpha_star, R_star, fresh_source, teacher, camera: str,
+                 cache: PoolCache | None):
+        self.config, self.refresh, self.fresh, self.pool = config, -1, None, None
+        options = dict(batch_size=config.batch_size, inverse_propensity=config.inverse_propensity,
+                       bins=config.azimuth_bins)
+        if config.fresh_pool > 0:
+            self.fresh = FreshPools(fresh_source, config.fresh_pool, config.seed, teacher, camera, cache=cache,
+                                    **options)
+        else:
+            self.pool = TrainingPool(dataset, alpha_star, R_star, seed=config.seed + 2, **options)
+            if config.weights.w_percep and len(set(self.pool.ids.tolist())) < 2:
+                raise ValueError("dataset must hold at least two instances for the min-k perceptual loss")
+
+    def at(self, step: int) -> TrainingPool:
+        if self.fresh is not None and step // self.config.fresh_every != self.refresh:
+            self.restore(step // self.config.fresh_every)
+        return self.pool
+
+    def restore(self, refresh: int) -> None:
+        """Makes fresh pool number ``refresh`` the current one (a resumed run's: nothing for -1)."""
+        if self.fresh is not None and refresh >= 0:
+            more = self.config.max_steps is None or (refresh + 1) * self.config.fresh_every < self.config.max_steps
+            self.refresh, self.pool = refresh, self.fresh.get(refresh, prefetch=more)
+
+    def close(self) -> None:
+        if self.fresh is not None:
+            self.fresh.close()
+
+
+class _Run:
+    """What a checkpoint holds besides the settings: the step count, the log, the weights, the
+    optimiser, the sampler and the sphere samples' generator; rank 0 alone writes it."""
+
+    def __init__(self, config: TrainConfig, parallel, model: C3DM, optimiser, sphere_generator, pools: _Pools,
+                 identity: dict):
+        self.config, self.model, self.optimiser, self.sphere_generator = config, model, optimiser, sphere_generator
+        self.pools, self.identity, self.step, self.history = pools, identity, 0, []
+        self.writer = parallel is None or parallel.writer  # the process that checkpoints and shows progress
+
+    def checkpoint(self) -> None:
+        if self.config.checkpoint_path and self.writer:
+            save_checkpoint(self.config.checkpoint_path, {
+                "model": {"config": asdict(self.model.config), "state_dict": self.model.state_dict()},
+                "optimiser": self.optimiser.state_dict(), "sampler": self.pools.pool.sampler.state_dict(),
+                "sphere_generator": self.sphere_generator.get_state(), "step": self.step,
+                "refresh": self.pools.refresh, "history": self.history, "run": self.identity})
+
+    def resume(self) -> None:
+        """Restores the state of ``config.checkpoint_path`` if that file exists (``check_resume``)."""
+        path = self.config.checkpoint_path
+        if not (path and os.path.exists(path)):
+            return
+        state = load_checkpoint(path)
+        check_resume(path, state["run"], self.identity, self.config.resume_may_change)
+        self.step, self.history = state["step"], state["history"]
+        self.pools.restore(state["refresh"])
+        try:
+            self.model.load_state_dict(state["model"]["state_dict"])
+            self.optimiser.load_state_dict(state["optimiser"])
+            self.sphere_generator.set_state(state["sphere_generator"])
+            self.pools.pool.sampler.load_state_dict(state["sampler"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as error:  # a damaged entry of the right run
+            raise CheckpointError(f"{path}: cannot restore the training state "
+                                  f"({type(error).__name__}: {error})") from None
+
+
+def _elapsed(start_time: float, parallel) -> float:
+    """Seconds this call has trained; under ``parallel`` rank 0's count, so that all ranks agree."""
+    seconds = time.monotonic() - start_time
+    return seconds if parallel is None else parallel.agree(seconds)
+
+
+@dataclass
+class TrainResult:
+    """What a training call returns (``fit_c3dm``).
+
+    Attributes:
+        model: the trained C3DM (on ``config.device``, in train mode).
+        history: one dict per step of the run, resumed steps included: the weighted value of
+            each term (keys of ``losses.TERMS``) and ``"total"``.
+        stopped: the run ended early, on a stop request (``Parallel.request_stop``).
+    """
+
+    model: C3DM
+    history: list[dict[str, float]]
+    stopped: bool = False
+
+    @property
+    def steps(self) -> int:
+        """The run's step count (resumed steps included)."""
+        return len(self.history)
+
+
 def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
                fresh_source: Callable[[int, int], Sequence[dict]] | None = None, parallel=None,
                pool_cache: PoolCache | None = None) -> C3DM:
@@ -225,163 +389,79 @@ def train_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
             lifted once, and the numbers are those without it.
 
     Returns:
-        The trained C3DM (on ``config.device``, in train mode) with ``model.history``.
+        The trained C3DM (on ``config.device``, in train mode), its log as ``model.history``
+        (``fit_c3dm`` returns the two side by side, in a ``TrainResult``).
     """
+    result = fit_c3dm(dataset, teacher, config, fresh_source, parallel, pool_cache)
+    result.model.history = result.history
+    return result.model
+
+
+def fit_c3dm(dataset: Sequence[dict], teacher, config: TrainConfig,
+             fresh_source: Callable[[int, int], Sequence[dict]] | None = None, parallel=None,
+             pool_cache: PoolCache | None = None) -> TrainResult:
+    """The training loop of ``train_c3dm`` (same arguments), returning the model and its log."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig (e.g. TrainConfig(max_steps=100), or a recipe's "
                          f"train_config), got {type(config).__name__}")
-    missing = [name for name in ("basis", "alpha", "R") if not hasattr(teacher, name)]
-    if missing:
-        raise ValueError(f"teacher must be a fitted teacher (fit_teacher or Recipe.fit_teacher: basis, alpha, R), "
-                         f"got {type(teacher).__name__} without {', '.join(missing)}")
     check_samples(dataset)
     if config.checkpoint_path:
         check_checkpoint_path(config.checkpoint_path)
-    camera, dtype = dataset[0]["camera"], DTYPES[config.dtype]
-    basis = torch.as_tensor(teacher.basis).detach().to(dtype)
-    if basis.dim() != 3 or basis.shape[2] != 3 or basis.shape[1] != dataset[0]["keypoints"].shape[0]:
-        raise ValueError(f"teacher.basis must have shape (D+1, K, 3) with K = {dataset[0]['keypoints'].shape[0]} "
-                         f"keypoints, got {tuple(basis.shape)}")
-    if not torch.isfinite(basis).all():
-        raise ValueError("teacher.basis must be finite, got NaN or inf")
-    D = basis.shape[0] - 1
-    fresh = config.fresh_pool > 0
+    fresh, camera, dtype = config.fresh_pool > 0, dataset[0]["camera"], DTYPES[config.dtype]
     if fresh and fresh_source is None:
         raise ValueError("config.fresh_pool > 0 needs a fresh_source (e.g. synthetic_source(category))")
     if pool_cache is not None and not fresh:
         raise ValueError("pool_cache keeps fresh pools: it needs config.fresh_pool > 0 and a fresh_source")
-    if not fresh:
-        alpha_star, R_star = (torch.as_tensor(v).detach().to(dtype) for v in (teacher.alpha, teacher.R))
-        if tuple(alpha_star.shape) != (len(dataset), D) or tuple(R_star.shape) != (len(dataset), 3, 3):
-            raise ValueError(f"teacher.alpha and teacher.R must have shapes ({len(dataset)}, {D}) and "
-                             f"({len(dataset)}, 3, 3) (one per sample), got {tuple(alpha_star.shape)} and "
-                             f"{tuple(R_star.shape)}")
-        fitted = getattr(teacher, "fitted", None)
-        if fitted is not None and not bool(torch.as_tensor(fitted).all()):
-            # A frame the teacher could not fit has no R* to weight it by viewpoint nor to anchor
-            # L_pr; it is left out of training rather than trained on a placeholder pose.
-            keep = torch.as_tensor(fitted).cpu().nonzero()[:, 0]
-            warnings.warn(f"train_c3dm: {len(dataset) - len(keep)} of {len(dataset)} samples have no teacher targets "
-                          f"(teacher.fitted is False: too few visible keypoints) and are left out of training",
-                          stacklevel=2)
-            dataset = [dataset[int(i)] for i in keep]
-            alpha_star, R_star = alpha_star[keep], R_star[keep]
-        for name, value in (("teacher.alpha", alpha_star), ("teacher.R", R_star)):
-            if not torch.isfinite(value).all():
-                raise ValueError(f"{name} must be finite for every sample the teacher fitted, got NaN or inf")
-    problem = batch_problem(config.batch_size, 1 if parallel is None else parallel.world_size)
-    if problem and config.weights.w_percep:
-        raise ValueError(f"config.batch_size {problem} (or weights.w_percep = 0)")
-    pool_size = config.fresh_pool if fresh else len(dataset)
-    if config.batch_size > pool_size:
-        raise ValueError(f"config.batch_size is {config.batch_size}, more than the {pool_size} samples it is drawn "
-                         f"from ({'config.fresh_pool' if fresh else 'the dataset'}); lower TrainConfig.batch_size")
+    basis, dataset, alpha_star, R_star = _check_teacher(dataset, teacher, dtype, fresh)
+    D = basis.shape[0] - 1
+    world_size = 1 if parallel is None else parallel.world_size
+    _check_batch(config, config.fresh_pool if fresh else len(dataset), fresh, world_size)
 
     device = check_device(config.device, "TrainConfig.device")
     model = _build_model(config, dataset[0], D).to(device, dtype)
-    identity = run_identity(config, model.config, _data_facts(dataset, D, fresh))
     params = model.parameters()
     optimiser = (torch.optim.Adam(params, lr=config.lr) if config.optimiser == "adam"
                  else torch.optim.SGD(params, lr=config.lr, momentum=0.9))
     extractor = (FilterBankFeatures() if config.features == "filterbank" else PhotometricFeatures()).to(device, dtype)
     sphere_generator = torch.Generator().manual_seed(config.seed + 1)
     basis_star = basis.permute(1, 2, 0).contiguous().to(device)  # (K, 3, D+1)
-    step, refresh = 0, -1
-
-    pool_options = dict(batch_size=config.batch_size, inverse_propensity=config.inverse_propensity,
-                        bins=config.azimuth_bins)
-    pool, pools = None, None
-    if fresh:
-        pools = FreshPools(fresh_source, config.fresh_pool, config.seed, teacher, camera, cache=pool_cache,
-                           **pool_options)
-    else:
-        pool = TrainingPool(dataset, alpha_star, R_star, seed=config.seed + 2, **pool_options)
-        if config.weights.w_percep and len(set(pool.ids.tolist())) < 2:
-            raise ValueError("dataset must hold at least two instances for the min-k perceptual loss")
-
-    def more_pools(refresh: int) -> bool:
-        """Whether a pool after number ``refresh`` can still be needed (worth prefetching)."""
-        return config.max_steps is None or (refresh + 1) * config.fresh_every < config.max_steps
-
-    writer = parallel is None or parallel.writer  # the process that checkpoints and shows progress
-
-    def checkpoint():
-        if config.checkpoint_path and writer:
-            save_checkpoint(config.checkpoint_path, {
-                "model": {"config": asdict(model.config), "state_dict": model.state_dict()},
-                "optimiser": optimiser.state_dict(), "sampler": pool.sampler.state_dict(),
-                "sphere_generator": sphere_generator.get_state(), "step": step, "refresh": refresh,
-                "history": model.history, "run": identity})
-
-    def progress() -> float:
-        """Fraction of the run done: by steps, or by this call's wall-clock budget."""
-        done = 0.0 if config.max_steps is None else step / config.max_steps
-        if config.max_minutes is not None:
-            done = max(done, elapsed() / (60 * config.max_minutes))
-        return min(done, 1.0)
-
-    def elapsed() -> float:
-        """Seconds this call has trained; under ``parallel`` rank 0's count, so that all ranks agree."""
-        seconds = time.monotonic() - start_time
-        return seconds if parallel is None else parallel.agree(seconds)
-
+    pools = _Pools(config, dataset, alpha_star, R_star, fresh_source, teacher, camera, pool_cache)
+    run = _Run(config, parallel, model, optimiser, sphere_generator, pools,
+               run_identity(config, model.config, _data_facts(dataset, D, fresh)))
     try:
-        if config.checkpoint_path and os.path.exists(config.checkpoint_path):
-            state = load_checkpoint(config.checkpoint_path)
-            check_resume(config.checkpoint_path, state["run"], identity, config.resume_may_change)
-            step, refresh, model.history = state["step"], state["refresh"], state["history"]
-            if fresh and refresh >= 0:
-                pool = pools.get(refresh, prefetch=more_pools(refresh))
-            try:
-                model.load_state_dict(state["model"]["state_dict"])
-                optimiser.load_state_dict(state["optimiser"])
-                sphere_generator.set_state(state["sphere_generator"])
-                pool.sampler.load_state_dict(state["sampler"])
-            except (RuntimeError, ValueError, KeyError, TypeError) as error:  # a damaged entry of the right run
-                raise CheckpointError(f"{config.checkpoint_path}: cannot restore the training state "
-                                      f"({type(error).__name__}: {error})") from None
-
-        forward = model if parallel is None else parallel.start(model, step)
-        start_time = time.monotonic()
-        bar = tqdm(total=config.max_steps, initial=step, disable=not (config.progress and writer), desc="C3DM")
+        run.resume()
+        forward = model if parallel is None else parallel.start(model, run.step)
+        start_time, stop = time.monotonic(), False
+        bar = tqdm(total=config.max_steps, initial=run.step, disable=not (config.progress and run.writer), desc="C3DM")
         model.train()
-        while config.max_steps is None or step < config.max_steps:
-            if config.max_minutes is not None and elapsed() > 60 * config.max_minutes:
+        while not stop and (config.max_steps is None or run.step < config.max_steps):
+            seconds = 0.0 if config.max_minutes is None else _elapsed(start_time, parallel)
+            if config.max_minutes is not None and seconds > 60 * config.max_minutes:
                 break
-            if fresh and step // config.fresh_every != refresh:
-                refresh = step // config.fresh_every
-                pool = pools.get(refresh, prefetch=more_pools(refresh))
-            if config.lr_schedule == "cosine":
-                for group in optimiser.param_groups:
-                    group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * progress()))
+            pool = pools.at(run.step)
+            for group in optimiser.param_groups:
+                group["lr"] = lr_at(config, run.step, seconds)
             idx = pool.sampler.sample() if parallel is None else parallel.shard(pool.sampler.sample())
-            batch = collate(pool.samples, idx, device, dtype)
+            batch = pool.batch(idx, device, dtype)  # with alpha*, R* and the min-k pairs
             out = forward(batch["image"], batch["mask"], CameraSpec(camera, batch["intrinsics"]))
-            terms = loss_terms(model, out, batch, pool.alpha_star[idx].to(device, dtype),
-                               pool.R_star[idx].to(device, dtype),
-                               basis_star, config.weights, extractor, allowed_pairs(pool.ids[idx]).to(device),
-                               sphere_generator)
+            terms = step_terms(model, out, batch, basis_star, config.weights, extractor, sphere_generator)
             total, logged = total_loss(terms, config.weights, camera)
             optimiser.zero_grad(set_to_none=True)
             total.backward()
             optimiser.step()
-            step += 1
-            logged, stop = {**logged, "total": float(total.detach())}, False
+            run.step += 1
+            logged = {**logged, "total": float(total.detach())}
             if parallel is not None:
-                logged, stop = parallel.after_step(logged)
-            model.history.append(logged)
+                logged, stop = parallel.after_step(logged)  # the ranks' mean, and whether to stop
+            run.history.append(logged)
             bar.update(1)
-            bar.set_postfix(loss=f"{model.history[-1]['total']:.4f}")
-            if step % config.checkpoint_every == 0:
-                checkpoint()
-            if stop:
-                break
+            bar.set_postfix(loss=f"{logged['total']:.4f}")
+            if run.step % config.checkpoint_every == 0:
+                run.checkpoint()
     finally:
-        if pools is not None:
-            pools.close()
+        pools.close()
     bar.close()
-    checkpoint()
+    run.checkpoint()
     if parallel is not None:
         parallel.wait_for_rank_0()  # every rank returns once the last checkpoint is written
-    return model
-
+    return TrainResult(model, run.history, stopped=stop)

@@ -1,12 +1,12 @@
 """One training step's loss terms (Eq. 19's summands): which loss of ``minic3dm.losses`` reads what.
 
-``loss_terms`` hands each term of non-zero weight its inputs from the model's output, the batch
+``step_terms`` hands each term of non-zero weight its inputs from the model's output, the batch
 and the teacher's targets: the prior (Eq. 4) the keypoints and the teacher's alpha*, R*, B*; the
 projection term (Eq. 5 / App. C Eq. 16) the forward pass's X, R and t (t is solved once, in
 ``C3DM.forward``); the perceptual min-k (Eqs. 6-7) the features of the batch's images; the
 embedding alignment (Eq. 8) kappa and R; the mask loss (Eq. 9) the basis B at sphere samples;
 the texture loss (Eq. 13) the network C on the mask pixels. ``train_c3dm`` sums them with
-``losses.total_loss``.
+``losses.total_loss``. ``loss_terms`` is the same step with the teacher targets passed apart.
 """
 from __future__ import annotations
 
@@ -17,19 +17,18 @@ from minic3dm.losses import (LossWeights, emb_align_loss, mask_loss, min_k_perce
 from minic3dm.model import C3DM, C3DMOutput
 
 
-def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tensor, R_star: torch.Tensor,
-               basis_star: torch.Tensor, weights: LossWeights, extractor, allowed: torch.Tensor,
-               generator: torch.Generator) -> dict[str, torch.Tensor]:
+def step_terms(model: C3DM, out: C3DMOutput, batch: dict, basis_star: torch.Tensor, weights: LossWeights,
+               extractor, generator: torch.Generator) -> dict[str, torch.Tensor]:
     """Every term of Eq. (19) whose weight is non-zero, unweighted, keyed by ``losses.TERMS``.
 
     Args:
         model: the C3DM (its B and C networks are needed by the mask and texture losses).
         out: ``model(images, masks, camera)`` on the batch.
-        batch: the collated batch (``collate``).
-        alpha_star: (B, D) and R_star: (B, 3, 3), the teacher targets of the batch.
+        batch: the collated batch with its teacher targets (``TrainingPool.batch``): besides the
+            samples' tensors, ``alpha_star`` (B, D) and ``R_star`` (B, 3, 3), read by the prior,
+            and ``allowed`` (B, B) bool, which images the min-k loss may compare.
         basis_star: (K, 3, D+1) the teacher basis at the keypoints, layout of ``out.basis``.
         weights: LossWeights; extractor: feature extractor of the appearance losses.
-        allowed: (B, B) bool, which images the min-k loss may compare.
         generator: source of the mask loss's sphere samples and the min-k loss's pixel samples.
 
     The inputs are trusted: the batch comes from samples checked at ``train_c3dm``
@@ -44,17 +43,17 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
     terms = {}
     if w["pr"]:
         terms["pr"] = prior_loss(out.basis, out.alpha, out.R, batch["keypoints"], batch["keypoint_visibility"],
-                                 basis_star.expand(B, -1, -1, -1), alpha_star, R_star, tuple(images.shape[-2:]),
-                                 weights.w_alpha, weights.w_R, weights.eps_pr, weights.w_basis, weights.eps_R,
-                                 check=False)
+                                 basis_star.expand(B, -1, -1, -1), batch["alpha_star"], batch["R_star"],
+                                 tuple(images.shape[-2:]), weights.w_alpha, weights.w_R, weights.eps_pr,
+                                 weights.w_basis, weights.eps_R, check=False)
     if w["repro"]:
         repro = ray_projection_loss if cam == "perspective" else reprojection_loss
         eps = weights.eps_ray if cam == "perspective" else weights.eps_repro
         terms["repro"] = repro(out.X, out.R, masks, K, eps, t=out.t, check=False).loss  # t solved once, in forward
     if w["percep"]:
         terms["percep"] = min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
-                                                weights.k, weights.eps_percep, allowed, n_pixels=weights.percep_pixels,
-                                                generator=generator, check=False)
+                                                weights.k, weights.eps_percep, batch["allowed"],
+                                                n_pixels=weights.percep_pixels, generator=generator, check=False)
     if w["emb_align"]:
         terms["emb_align"] = emb_align_loss(out.kappa, out.R, masks, check=False)
     if w["mask"]:
@@ -69,3 +68,13 @@ def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tens
                                     extractor, weights.w_tex_photo, weights.w_tex_percep, weights.eps_photo,
                                     weights.eps_percep, check=False)
     return terms
+
+
+def loss_terms(model: C3DM, out: C3DMOutput, batch: dict, alpha_star: torch.Tensor | None,
+               R_star: torch.Tensor | None, basis_star: torch.Tensor | None, weights: LossWeights, extractor,
+               allowed: torch.Tensor | None, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+    """``step_terms`` with every input of the step named, the teacher targets alpha_star (B, D),
+    R_star (B, 3, 3) and the min-k pairs ``allowed`` (B, B) given beside a plain ``collate``
+    batch (notebook 08 writes one step out this way); an input whose term is off may be None."""
+    batch = {**batch, "alpha_star": alpha_star, "R_star": R_star, "allowed": allowed}
+    return step_terms(model, out, batch, basis_star, weights, extractor, generator)
