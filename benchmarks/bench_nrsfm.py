@@ -23,7 +23,9 @@ Metrics (``minic3dm.nrsfm.metrics``): normalised error = camera-frame MPJPE afte
 the best of the depth flip, divided by the ground truth's RMS radius; PA-MPJPE (similarity
 alignment, proper rotations only) in canonical units, after the better of one depth flip shared
 by all frames (orthographic NR-SFM cannot tell a reconstruction from its global mirror image,
-and PA-MPJPE does not forgive reflections); fit time (wall clock and process CPU).
+and PA-MPJPE does not forgive reflections); fit time, process CPU and wall clock (the wall
+time of a fit on idle cores is what a user waits; on a shared machine the CPU time is the
+steadier measure).
 
 Reliability (``--reliability``): the teacher exactly as C3DM gets it (``minic3dm.teacher.fit_teacher``
 with the category's D and the default ``C3DPOConfig``) on data seeds 0-9 of each category (teacher
@@ -192,10 +194,11 @@ def reliability_job(job: tuple, n: int, threads: int) -> tuple:
 def reliability_table(rows: list[tuple], categories: list[str], data_seeds: list[int]) -> str:
     """One line per data seed, one column per category (teacher seed 0)."""
     cell = {(r[0], r[1]): r for r in rows if r[2] == 0}
-    lines = ["| data seed | " + " | ".join(f"{c}: R* mean / median (deg), norm. err, CPU s" for c in categories) + " |",
+    header = " | ".join(f"{c}: R* mean / median (deg), norm. err, CPU s / wall s" for c in categories)
+    lines = [f"| data seed | {header} |",
              "|---|" + "---|" * len(categories)]
     for seed in data_seeds:
-        lines.append(f"| {seed} | " + " | ".join("{3:.1f} / {4:.1f}, {5:.3f}, {7:.0f}".format(*cell[c, seed])
+        lines.append(f"| {seed} | " + " | ".join("{3:.1f} / {4:.1f}, {5:.3f}, {7:.0f} / {6:.0f}".format(*cell[c, seed])
                                                 for c in categories) + " |")
     return "\n".join(lines)
 
@@ -218,7 +221,8 @@ def reliability(args) -> None:
                      + " / ".join(f"{a:.1f}" for a in by_teacher)
                      + f" deg; the ground truth's own rotation floor (`rotation_floor`, data seed "
                      f"{args.data_seeds[0]}) {floor:.1f} deg; fit {min(r[7] for r in mine):.0f}-"
-                     f"{max(r[7] for r in mine):.0f} CPU s")
+                     f"{max(r[7] for r in mine):.0f} CPU s, {min(r[6] for r in mine):.0f}-"
+                     f"{max(r[6] for r in mine):.0f} s wall")
     text = "\n".join(provenance("benchmarks/bench_nrsfm.py", args.threads) + [
         f"- `fit_teacher` with the recipe's D ({', '.join(f'{c} {recipes.get(c).n_basis}' for c in args.categories)}), "
         f"{args.n} frames, teacher seed 0, {args.workers} worker(s). R* error: the angle to the true rotations after "
@@ -240,8 +244,8 @@ def category_job(name: str, args) -> list[tuple]:
 def compact_table(rows: list[tuple]) -> tuple[str, list[str]]:
     """One line per setting: flat depth, EM-PPCA and C3DPO side by side, and a line counting C3DPO's wins;
     the other methods as lines of text."""
-    lines = ["| data | camera | corruption | D | flat depth | EM-PPCA | C3DPO | C3DPO CPU s |",
-             "|---|---|---|---:|---:|---:|---:|---:|"]
+    lines = ["| data | camera | corruption | D | flat depth | EM-PPCA | C3DPO | C3DPO CPU s | C3DPO wall s |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     others, settings, wins = [], list(dict.fromkeys(r[:3] for r in rows)), 0
     for data, camera, corruption in settings:
         mine = {r[3].split(" (D=")[0]: r for r in rows if r[:3] == (data, camera, corruption)}
@@ -249,7 +253,8 @@ def compact_table(rows: list[tuple]) -> tuple[str, list[str]]:
         wins += c3dpo[4] < em[4]
         best = "**{:.3f}** ({:.3f})" if c3dpo[4] < em[4] else "{:.3f} ({:.3f})"
         lines.append(f"| {data} | {camera} | {corruption} | {N_BASIS[data]} | {flat[4]:.3f} ({flat[5]:.3f}) | "
-                     f"{em[4]:.3f} ({em[5]:.3f}) | {best.format(c3dpo[4], c3dpo[5])} | {c3dpo[7]:.0f} |")
+                     f"{em[4]:.3f} ({em[5]:.3f}) | {best.format(c3dpo[4], c3dpo[5])} | {c3dpo[7]:.0f} | "
+                     f"{c3dpo[6]:.0f} |")
         others += [f"{data} ({corruption}), {r[3]}: {r[4]:.3f} ({r[5]:.3f})" for m, r in mine.items()
                    if m not in ("flat depth", "EM-PPCA", "C3DPO")]
     lines += ["", f"- C3DPO beats EM-PPCA on {wins} of {len(settings)} settings."]
