@@ -32,6 +32,11 @@ behind the defaults"):
   100 refinement steps instead of the fit's 1500 (about the same rotations at a fifth of the
   cost); 2000 training images for the teacher (C3DPO on cars needs them, notebook 3); 1500
   steps, the budget the car's settings were compared at.
+- ``MESH`` (your own object, ``python -m minic3dm.train --mesh FILE``: a rigid category made by
+  ``data_synth.Category.from_mesh`` with its default keypoints and fitted camera): a rigid
+  teacher (D = 0, the object does not deform), the mask loss on (the rendered masks are exact,
+  as for face and bird), fresh samples rendered from the mesh, the synthetic categories' sizes
+  and budget; not tuned.
 - ``OWN_DATA``: the library defaults (``LossWeights()``, the filter bank, App. A's networks,
   C3DPO's default D), no fresh samples (no renderer), the data's own image size.
 """
@@ -144,23 +149,27 @@ class Recipe:
                         model=default_model_config(sample, D, **self.model))
         return TrainConfig(**{**settings, **changes})
 
-    def fresh_source(self, image_size: int | None = None) -> Callable[[int, int], Sequence[dict]] | None:
+    def fresh_source(self, image_size: int | None = None, category=None) -> Callable[[int, int], Sequence[dict]] | None:
         """The renderer of fresh samples (``pools.synthetic_source``), None without fresh pools.
 
         Args:
             image_size: H = W of the rendered samples (None: the recipe's).
+            category: the ``data_synth.Category`` to render (None: the one named ``name``); a
+                mesh's category (``MESH``) has no name to look up.
         """
         if not self.fresh_pool:
             return None
         from minic3dm.pools import synthetic_source
 
-        return synthetic_source(self.name, image_size=image_size or self.image_size)
+        return synthetic_source(self.name if category is None else category, image_size=image_size or self.image_size)
 
 
 CAR = Recipe("car", n_basis=3, weights=LossWeights(w_percep=1.0, w_R=10.0, eps_R=0.05), features="photometric",
              model={"phi_context": True})
 FACE = Recipe("face", n_basis=7, weights=LossWeights(w_mask=1.0))
 BIRD = Recipe("bird", n_basis=5, weights=LossWeights(w_mask=1.0))
+MESH = Recipe("mesh", n_basis=0, weights=LossWeights(w_mask=1.0))
+"""Your own mesh file (``data_synth.Category.from_mesh``): rigid, rendered, fresh samples."""
 OWN_DATA = Recipe(None, n_basis=C3DPOConfig.n_basis, fresh_pool=0, image_size=None)
 """Your own images (``minic3dm.userdata``): the library defaults, no fresh samples."""
 

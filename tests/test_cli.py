@@ -160,7 +160,7 @@ def test_a_teacher_fitted_on_other_data_is_refused(run, tmp_path, capsys):
 
 @pytest.mark.parametrize("options, message", [
     (["--category", "car", "--steps", "2", "--minutes", "1"], "argument --minutes: not allowed with argument --steps"),
-    (["--steps", "2"], "one of the arguments --category --data is required"),
+    (["--steps", "2"], "one of the arguments --category --data --mesh is required"),
     (["--category", "car"], "one of the arguments --steps --minutes is required"),
     (["--resume"], "argument --resume: {out} holds no run to continue"),
     (["--category", "car", "--steps", "2", "--image-size", "40"], "argument --image-size: must be a multiple of 16"),
@@ -318,3 +318,27 @@ def test_the_command_and_the_demo_train_with_the_same_recipe_and_config(category
     assert cli_config.checkpoint_path == str(tmp_path / "run" / runs.CHECKPOINT)
     assert dataclasses.replace(cli_config, checkpoint_path=None, checkpoint_every=demo_config.checkpoint_every) \
         == demo_config
+
+
+@pytest.mark.slow
+def test_a_mesh_file_trains_and_evaluates_with_the_mesh_recipe(tmp_path, capsys):
+    """Your own object: a multi-part open mesh file goes through train --mesh and evaluate."""
+    torch.set_num_threads(1)
+    parts = [trimesh.creation.box().apply_translation((-0.5, 0, 0)),
+             trimesh.creation.box(extents=(1, 0.6, 0.6)).apply_translation((0.5, 0, 0))]
+    parts[1].update_faces(parts[1].triangles_center[:, 0] < 0.9)  # an open end
+    mesh = tmp_path / "parts.obj"
+    trimesh.util.concatenate(parts).export(mesh)
+    out = tmp_path / "run"
+    assert train_cli.main(["--mesh", str(mesh), "--out", str(out), "--steps", "4", "--n-train", "24",
+                           "--image-size", "32", "--teacher-steps", "10", "--batch-size", "8", "--fresh-pool", "8",
+                           "--fresh-every", "2", "--no-progress"]) == 0
+    settings = json.loads((out / runs.RUN_JSON).read_text())["settings"]
+    assert settings["recipe"] == "mesh" and settings["mesh"] == str(mesh.resolve()) and settings["category"] is None
+    assert runs.load_teacher(out / runs.TEACHER).basis.shape[0] == 1  # rigid: D = 0
+    assert evaluate_cli.main([str(out), "--n-test", "4"]) == 0
+    rows = {r["method"]: r for r in json.loads((out / runs.EVALUATION).read_text())["rows"]}
+    assert math.isfinite(rows["C3DM"]["d_depth"])
+    with pytest.raises(SystemExit):
+        train_cli.main(["--mesh", str(tmp_path / "none.obj"), "--out", str(tmp_path / "bad"), "--steps", "1"])
+    assert "argument --mesh" in capsys.readouterr().err

@@ -10,8 +10,9 @@
 
 Every file is written atomically (``minic3dm.io``), so a run killed at any moment leaves
 readable files. A run's data are rebuilt from its settings, as the demo builds them: a
-synthetic category renders ``n_train`` training images with seed ``protocol.PROTOCOL.train_seed + seed``
-and its held-out images with ``protocol.PROTOCOL.test_seed``; a ``--data`` folder trains on its instances
+synthetic category (built-in, or a ``--mesh`` file through ``Category.from_mesh``) renders ``n_train``
+training images with seed ``protocol.PROTOCOL.train_seed + seed`` and its held-out images with
+``protocol.PROTOCOL.test_seed``; a ``--data`` folder trains on its instances
 but a held-out ``protocol.PROTOCOL.test_fraction`` of them (split seeded by ``seed``).
 """
 from __future__ import annotations
@@ -37,7 +38,7 @@ from minic3dm.userdata import UserDataError, load_user_dataset
 
 RUN_JSON, TEACHER, CHECKPOINT, HISTORY, EVALUATION = (
     "run.json", "teacher.pt", "checkpoint.pt", "history.csv", "evaluation.json")
-SETTINGS = ("category", "data", "recipe", "seed", "batch_size", "n_train", "image_size", "n_basis", "teacher_steps",
+SETTINGS = ("category", "data", "mesh", "recipe", "seed", "batch_size", "n_train", "image_size", "n_basis", "teacher_steps",
             "fresh_pool", "fresh_every")
 """What defines a run: a command that continues it must have the same values."""
 
@@ -62,6 +63,8 @@ def read_run(folder: Path) -> dict | None:
         run = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise RunError(f"{path}: not a readable run file ({error})") from None
+    if isinstance(run, dict) and isinstance(run.get("settings"), dict):
+        run["settings"].setdefault("mesh", None)  # run files from before --mesh
     if not (isinstance(run, dict) and isinstance(run.get("settings"), dict) and set(run["settings"]) == set(SETTINGS)):
         raise RunError(f"{path}: not a run file of minic3dm.train (expected the settings {list(SETTINGS)})")
     return run
@@ -78,11 +81,13 @@ def setting_differences(recorded: dict, current: dict) -> list[str]:
             if recorded[key] != current[key]]
 
 
-def data_recipe(category: str | None) -> recipes.Recipe:
+def data_recipe(category: str | None, mesh: str | None = None) -> recipes.Recipe:
     """The recipe of a run's data, which gives a new run's teacher D, training-set size, image size
-    and fresh pools: a synthetic category's own (``minic3dm.recipes``); for a category without
-    one, the library defaults (``recipes.OWN_DATA``) with the ``Recipe`` defaults' fresh pools
-    and image size; ``OWN_DATA`` for a folder (None)."""
+    and fresh pools: a synthetic category's own (``minic3dm.recipes``); ``recipes.MESH`` for a
+    mesh file; for a category without one, the library defaults (``recipes.OWN_DATA``) with the
+    ``Recipe`` defaults' fresh pools and image size; ``OWN_DATA`` for a folder (None)."""
+    if mesh is not None:
+        return recipes.MESH
     if category is None:
         return recipes.OWN_DATA
     return recipes.RECIPES.get(category) or dataclasses.replace(
@@ -91,15 +96,33 @@ def data_recipe(category: str | None) -> recipes.Recipe:
 
 def run_recipe(settings: dict) -> recipes.Recipe:
     """The ``Recipe`` a run trains with: the loss weights, features, networks and lifting steps
-    of ``settings["recipe"]`` (``"default"``: ``recipes.OWN_DATA``), with the run's data
-    settings: the category its fresh pools are rendered from, the teacher's D (``n_basis``, or
-    the data's recipe's), the fresh pools, the image size and the training-set size. With the
-    default settings of a category that has a recipe it is that recipe."""
-    chosen = recipes.RECIPES.get(settings["recipe"], recipes.OWN_DATA)
-    D = data_recipe(settings["category"]).n_basis if settings["n_basis"] is None else settings["n_basis"]
-    return dataclasses.replace(chosen, name=settings["category"], n_basis=D, fresh_pool=settings["fresh_pool"],
-                               fresh_every=settings["fresh_every"], n_train=settings["n_train"],
-                               image_size=settings["image_size"] if settings["category"] is not None else None)
+    of ``settings["recipe"]`` (``"default"``: ``recipes.OWN_DATA``; ``"mesh"``: ``recipes.MESH``),
+    with the run's data settings: the category its fresh pools are rendered from, the teacher's
+    D (``n_basis``, or the data's recipe's), the fresh pools, the image size and the training-set
+    size. With the default settings of a category that has a recipe it is that recipe."""
+    chosen = recipes.MESH if settings["recipe"] == recipes.MESH.name else \
+        recipes.RECIPES.get(settings["recipe"], recipes.OWN_DATA)
+    data = data_recipe(settings["category"], settings["mesh"])
+    D = data.n_basis if settings["n_basis"] is None else settings["n_basis"]
+    rendered = settings["category"] is not None or settings["mesh"] is not None
+    return dataclasses.replace(chosen, name=settings["category"] or (data.name if rendered else None), n_basis=D,
+                               fresh_pool=settings["fresh_pool"], fresh_every=settings["fresh_every"],
+                               n_train=settings["n_train"], image_size=settings["image_size"] if rendered else None)
+
+
+def run_category(settings: dict):
+    """The ``data_synth`` Category a run renders: its built-in ``category``, or its ``mesh`` file
+    through ``Category.from_mesh`` (default keypoints and camera); None for a folder.
+
+    Raises:
+        MeshError: the mesh file does not load or cannot make a category (``data_synth.meshes``).
+    """
+    from data_synth import Category, get_category
+    from data_synth.meshes import load_mesh
+
+    if settings["mesh"] is not None:
+        return Category.from_mesh(load_mesh(settings["mesh"]), name=Path(settings["mesh"]).stem)
+    return None if settings["category"] is None else get_category(settings["category"])
 
 
 def require_run(folder: Path) -> dict:
@@ -139,9 +162,9 @@ def training_data(settings: dict, progress: bool = True) -> tuple[list[dict], ob
     """
     if settings["data"] is not None:
         return _folder_split(settings)[0].samples, None
-    from data_synth import get_category, make_dataset
+    from data_synth import make_dataset
 
-    category = get_category(settings["category"])
+    category = run_category(settings)
     train = make_dataset(category, settings["n_train"], seed=protocol.PROTOCOL.train_seed + settings["seed"],
                          image_size=settings["image_size"], progress=progress)
     return [train[i] for i in range(len(train))], category
@@ -153,8 +176,8 @@ def held_out_data(settings: dict, n_test: int) -> list[dict]:
         return _folder_split(settings)[1].samples
     from data_synth import make_dataset
 
-    test = make_dataset(settings["category"], n_test, seed=protocol.PROTOCOL.test_seed, image_size=settings["image_size"],
-                        progress=True)
+    test = make_dataset(run_category(settings), n_test, seed=protocol.PROTOCOL.test_seed,
+                        image_size=settings["image_size"], progress=True)
     return [test[i] for i in range(len(test))]
 
 

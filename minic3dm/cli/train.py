@@ -2,6 +2,7 @@
 
     python -m minic3dm.train --category car --steps 20000 --out runs/car
     python -m minic3dm.train --data DIR --recipe car --minutes 60 --out runs/mine --device cuda
+    python -m minic3dm.train --mesh chair.obj --steps 1500 --out runs/chair
     python -m minic3dm.train --out runs/car --resume --steps 40000
     torchrun --nproc_per_node 4 -m minic3dm.train --category car --steps 20000 --batch-size 40 --device cuda --out runs/car
 
@@ -12,12 +13,15 @@ What one command does (the files: ``minic3dm.cli.runs``):
    (naming what differs); ``--resume`` continues the run with its recorded settings (and its
    last limits unless ``--steps`` / ``--minutes`` are given).
 2. The recipe (``runs.run_recipe``): the loss weights, features, networks and lifting steps of
-   ``--recipe`` (default: the category's; ``default``, the library defaults ``recipes.OWN_DATA``,
-   for your own data), with the data's settings: the teacher's D, the training-set size, the
-   image size and the fresh pools (each from the category's recipe unless an option gives it).
+   ``--recipe`` (default: the category's; ``mesh``, ``recipes.MESH``, for a mesh file; ``default``,
+   the library defaults ``recipes.OWN_DATA``, for your own data), with the data's settings: the
+   teacher's D, the training-set size, the image size and the fresh pools (each from the
+   category's recipe unless an option gives it).
    The demo trains through the same ``Recipe`` methods, so that one command and the demo at the
    same options train alike.
-3. Data: ``--category`` renders ``--n-train`` images at ``--image-size``; ``--data DIR`` loads your
+3. Data: ``--category`` renders ``--n-train`` images at ``--image-size``, and so does ``--mesh FILE``
+   (your own object as a rigid category: ``Category.from_mesh`` with its default keypoints and
+   camera, ``data_synth.meshes``); ``--data DIR`` loads your
    folder (``minic3dm.userdata``) and holds out ``evaluate.protocol.PROTOCOL.test_fraction`` of its instances for
    ``python -m minic3dm.evaluate``. Synthetic categories also train on fresh samples
    (``recipe.fresh_source``), rendered every ``--fresh-every`` steps (``--fresh-pool 0``: the fixed set).
@@ -53,19 +57,20 @@ from minic3dm.train import TrainConfig, fit_c3dm
 from minic3dm.userdata import UserDataError
 from minic3dm.validation import check_device
 
-RECIPES = ("default", *recipes.RECIPES)
+RECIPES = ("default", recipes.MESH.name, *recipes.RECIPES)
 DEFAULTS = {"seed": 0, "batch_size": TrainConfig.batch_size, "n_basis": None, "teacher_steps": None}
 """Settings of a new run that no option gave, besides those of the data's recipe (``runs.data_recipe``:
 the training-set size, the image size, the fresh pools) and the recipe's name."""
 STOPPED = 130  # exit status of a run stopped by Ctrl-C or SIGTERM (128 + SIGINT, the shell's convention)
 
 
-def _new_run_defaults(category: str | None) -> dict:
+def _new_run_defaults(category: str | None, mesh: str | None) -> dict:
     """The settings of a new run that no option gave: ``DEFAULTS``, the data's recipe's sizes and
-    fresh pools, and the recipe (the category's, else ``"default"``)."""
-    data = runs.data_recipe(category)
+    fresh pools, and the recipe (the category's, ``"mesh"`` for a mesh file, else ``"default"``)."""
+    data = runs.data_recipe(category, mesh)
+    recipe = recipes.MESH.name if mesh is not None else category if category in recipes.RECIPES else "default"
     return {**DEFAULTS, "n_train": data.n_train, "image_size": data.image_size, "fresh_pool": data.fresh_pool,
-            "fresh_every": data.fresh_every, "recipe": category if category in recipes.RECIPES else "default"}
+            "fresh_every": data.fresh_every, "recipe": recipe}
 
 
 # ----------------------------------------------------------------------------- options
@@ -80,8 +85,10 @@ def _parser() -> argparse.ArgumentParser:
     data = parser.add_mutually_exclusive_group()
     data.add_argument("--category", choices=CATEGORIES, help="a synthetic category to render")
     data.add_argument("--data", type=Path, help="your own dataset folder (see minic3dm.userdata)")
+    data.add_argument("--mesh", type=Path, help="your own object: a mesh file (.ply .obj .stl .off .glb) to render")
     parser.add_argument("--recipe", choices=RECIPES,
-                        help="training settings by name (default: the category's; 'default' for --data)")
+                        help="training settings by name (default: the category's; 'mesh' for --mesh, "
+                             "'default' for --data)")
     limits = parser.add_mutually_exclusive_group()
     limits.add_argument("--steps", type=positive(int), help="train until the run has this many steps")
     limits.add_argument("--minutes", type=positive(float), help="train for this many minutes of wall clock")
@@ -113,8 +120,9 @@ def _settings(args, parser) -> tuple[dict, dict]:
         recorded = runs.read_run(args.out) if args.out.is_dir() else None
     except runs.RunError as error:
         parser.error(f"argument --out: {error}")
-    if given["data"] is not None:
-        given["data"] = str(given["data"].resolve())
+    for key in ("data", "mesh"):
+        if given[key] is not None:
+            given[key] = str(given[key].resolve())
     if args.resume:
         if recorded is None:
             parser.error(f"argument --resume: {args.out} holds no run to continue (no {runs.RUN_JSON})")
@@ -126,11 +134,11 @@ def _settings(args, parser) -> tuple[dict, dict]:
         limits = recorded["limits"] if args.steps is None and args.minutes is None else {
             "steps": args.steps, "minutes": args.minutes}
         return settings, limits
-    if given["category"] is None and given["data"] is None:
-        parser.error("one of the arguments --category --data is required (or --resume)")
+    if given["category"] is None and given["data"] is None and given["mesh"] is None:
+        parser.error("one of the arguments --category --data --mesh is required (or --resume)")
     if args.steps is None and args.minutes is None:
         parser.error("one of the arguments --steps --minutes is required (or --resume)")
-    settings = _new_run_defaults(given["category"])
+    settings = _new_run_defaults(given["category"], given["mesh"])
     settings.update({key: value for key, value in given.items() if value is not None})
     settings = {key: settings.get(key) for key in runs.SETTINGS}
     if recorded is not None and runs.setting_differences(recorded["settings"], settings):
@@ -147,10 +155,11 @@ def _check_settings(settings: dict, parser, world_size: int) -> None:
 
     if settings["seed"] < 0:
         parser.error(f"argument --seed: must be >= 0, got {settings['seed']}")
-    if settings["category"] is not None and (settings["image_size"] % 16 or settings["image_size"] > MAX_IMAGE_SIZE):
+    rendered = settings["category"] is not None or settings["mesh"] is not None
+    if rendered and (settings["image_size"] % 16 or settings["image_size"] > MAX_IMAGE_SIZE):
         parser.error(f"argument --image-size: must be a multiple of 16 up to {MAX_IMAGE_SIZE}, "
                      f"got {settings['image_size']}")
-    if settings["fresh_pool"] < 0 or (settings["fresh_pool"] and settings["category"] is None):
+    if settings["fresh_pool"] < 0 or (settings["fresh_pool"] and not rendered):
         parser.error(f"argument --fresh-pool: must be >= 0, and 0 with --data (fresh samples are rendered), "
                      f"got {settings['fresh_pool']}")
     B = settings["batch_size"]
@@ -249,11 +258,15 @@ def train_config(args, recipe: recipes.Recipe, sample: dict, teacher, device: st
 
 
 def _train(args, parallel: Parallel) -> int:
+    from data_synth.meshes import MeshError
+
     settings, out, say = args.settings, args.out, (print if parallel.writer else lambda *a, **k: None)
     try:
-        train, _ = runs.training_data(settings, progress=parallel.writer and not args.no_progress)
+        train, category = runs.training_data(settings, progress=parallel.writer and not args.no_progress)
     except UserDataError as error:
         args.parser.error(f"argument --data: {error}")
+    except MeshError as error:
+        args.parser.error(f"argument --mesh: {error}")
     recipe = runs.run_recipe(settings)
     _check_data(settings, train, recipe, args.parser, parallel.world_size)
     if parallel.writer:
@@ -270,7 +283,7 @@ def _train(args, parallel: Parallel) -> int:
         return 0
     begin = time.monotonic()
     with _stop_on_signals(parallel):
-        result = fit_c3dm(train, teacher, config, fresh_source=recipe.fresh_source(), parallel=parallel)
+        result = fit_c3dm(train, teacher, config, fresh_source=recipe.fresh_source(category=category), parallel=parallel)
     seconds, steps = time.monotonic() - begin, result.steps - start
     if parallel.writer:
         runs.write_history(out / runs.HISTORY, result.history)
