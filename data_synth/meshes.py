@@ -10,10 +10,13 @@ a star-shaped closed surface, one-to-one with the sphere whatever the mesh's top
 miss (through a hole, an open end, a gap between parts) get the smoothest radius over the hole
 (harmonic interpolation on the sphere mesh), so holes are capped. What the radial hull loses:
 everything a ray from the centre meets *before* its last crossing (inner faces, the inside of a
-cup, a through-hole, a limb's hidden side) is bridged over; ``hull_loss`` measures it.
+cup, a through-hole, a limb's hidden side) is bridged over, and a limb thinner than the sphere
+mesh's spacing between directions (about 4 degrees seen from the centre) ends short of its tip or
+breaks up; ``hull_loss`` measures the difference.
 
-The pieces, each used by ``from_mesh``: ``check_mesh`` (named errors for meshes that cannot
-work) after ``load_mesh``, ``mesh_centre``, ``radial_hull`` (``RadialHull``), ``farthest_point_keypoints`` and ``fitted_camera``.
+The pieces, in the order ``from_mesh`` uses them: ``load_mesh`` (files), ``check_mesh`` (named
+errors for meshes that cannot work), ``mesh_centre`` and ``radial_hull`` (``RadialHull``),
+``farthest_point_keypoints``, ``fitted_camera``.
 """
 from __future__ import annotations
 
@@ -37,7 +40,10 @@ FIT_RADIUS = 1.4
 bounding radius about its centre is at most this (with the default translation jitter);
 ``fitted_camera`` moves back for larger ones."""
 DEFAULT_KEYPOINTS = 16
-"""Default keypoint count of ``from_mesh``: see ``farthest_point_keypoints``."""
+"""Default keypoint count of ``from_mesh`` (``farthest_point_keypoints``): the rigid teacher
+needs 3 visible keypoints a view, and 16 spread points leave at least 3, and about 10, visible
+in nearly every view of long, limbed and holed meshes (``tests/test_meshes.py``); 8 leave fewer
+than 3 in up to a sixth of the views of a thin-limbed one."""
 
 
 class MeshError(ValueError):

@@ -5,7 +5,7 @@ The forward pass composes the small networks of ``minic3dm.nets``:
     kappa = Phi(I)                       (B, 3, H', W')   canonical map on S^2
     alpha, beta, R = heads(I)            (B, D), (B, D'), (B, 3, 3)
     basis = B(kappa)                     (B, 3, D+1, H', W')   mean shape + D basis vectors
-    X = B(kappa) [1; alpha]              Eq. (1), viewpoint-free points
+    X = B(kappa) [1; alpha]              Eq. (1), viewpoint-free points (``nets.deform``)
     t = argmin_t reprojection(R X + t)   Eq. (5) / App. C Eq. (17), closed form over the mask
     points = R X + t                     Eq. (2), camera frame
 
@@ -305,24 +305,26 @@ class C3DM(nn.Module):
         H, W = images.shape[-2:]
         if (H, W) != (self.config.image_size,) * 2:
             raise ValueError(f"images must be {self.config.image_size} x {self.config.image_size}, got {H} x {W}")
-        B = images.shape[0]
+        B, maps = images.shape[0], map_size((H, W))  # maps: (H', W')
         camera_model, K = self._camera(camera, B, images)
+        map_mask = check_masks(masks, B, maps)  # (B, 1, H', W'), the input masks at the maps' resolution
         fused, last = self.backbone(images, masks, check=False)  # (B, Cf, H', W'), (B, widths[-1], H/16, W/16)
+        # Phi may read the heads' hidden layer (phi_context). It runs before the heads' outputs: the
+        # gradients that meet in that layer are summed in graph order, the order RESULTS was trained in.
         hidden = self.heads.trunk(last.flatten(1))  # (B, head_hidden)
         kappa = self.phi(fused, hidden if self.config.phi_context else None)  # (B, 3, H', W')
-        mask = check_masks(masks, B, tuple(kappa.shape[-2:]))  # (B, 1, H', W')
-        alpha, beta, R = self.heads.from_hidden(hidden)
+        alpha, beta, R = self.heads.from_hidden(hidden)  # (B, D), (B, D'), (B, 3, 3)
         if self.beta_colour is not None:
             m = masks.to(images.dtype)
             colour = (images * m).sum((2, 3)) / m.sum((2, 3))  # (B, 3) mean colour on the mask
             beta = beta + self.beta_colour(colour)
-        basis = self.B(kappa, basis_support(masks, tuple(kappa.shape[-2:])), check=False)  # (B, 3, D+1, H', W')
+        basis = self.B(kappa, basis_support(masks, maps), check=False)  # (B, 3, D+1, H', W')
         X = deform(basis, alpha)  # (B, 3, H', W'), Eq. (1)
-        t = solve_translation(X, R, mask, K, camera_model, (H, W), self.config.ortho_distance)
+        t = solve_translation(X, R, map_mask, K, camera_model, (H, W), self.config.ortho_distance)
         points = torch.einsum("bij,bjhw->bihw", R, X) + t[:, :, None, None]  # Eq. (2)
-        depth = points[:, 2:3] * mask
+        depth = points[:, 2:3] * map_mask
         return C3DMOutput(kappa=kappa, basis=basis, alpha=alpha, beta=beta, R=R, t=t, X=X, points=points,
-                          depth=depth, mask=mask, K=K, camera_model=camera_model)
+                          depth=depth, mask=map_mask, K=K, camera_model=camera_model)
 
     @torch.no_grad()
     def reconstruct(self, images: torch.Tensor, masks: torch.Tensor,

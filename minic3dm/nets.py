@@ -346,20 +346,24 @@ def deform(basis: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
     """Eq. (1): ``X = B(kappa) [1; alpha]``, the mean shape plus the weighted basis vectors.
 
     Args:
-        basis: a basis map (B, 3, D+1, H', W') or per-point bases (B, N, 3, D+1).
+        basis: a basis map (B, 3, D+1, H', W'), per-point bases (B, N, 3, D+1), or the bases
+            (N, 3, D+1) of N points shared by the batch (sphere samples, ``losses.mask_loss``).
         alpha: (B, D) shape codes.
 
     Returns:
         points X, (B, 3, H', W') or (B, N, 3), in the viewpoint-free canonical frame.
     """
-    if not isinstance(basis, torch.Tensor) or basis.dim() not in (4, 5):
+    if not isinstance(basis, torch.Tensor) or basis.dim() not in (3, 4, 5):
         got = tuple(basis.shape) if isinstance(basis, torch.Tensor) else type(basis).__name__
-        raise ValueError(f"basis must have shape (B, 3, D+1, H', W') or (B, N, 3, D+1), got {got}")
-    is_map = basis.dim() == 5
-    D1 = basis.shape[2] if is_map else basis.shape[3]
-    if not isinstance(alpha, torch.Tensor) or tuple(alpha.shape) != (basis.shape[0], D1 - 1):
+        raise ValueError(f"basis must have shape (B, 3, D+1, H', W'), (B, N, 3, D+1) or (N, 3, D+1), got {got}")
+    is_map, shared = basis.dim() == 5, basis.dim() == 3
+    D1 = basis.shape[2] if is_map else basis.shape[-1]
+    B = alpha.shape[0] if shared and isinstance(alpha, torch.Tensor) and alpha.dim() == 2 else basis.shape[0]
+    if not isinstance(alpha, torch.Tensor) or tuple(alpha.shape) != (B, D1 - 1):
         got = tuple(alpha.shape) if isinstance(alpha, torch.Tensor) else type(alpha).__name__
-        raise ValueError(f"alpha must have shape (B, D) = ({basis.shape[0]}, {D1 - 1}), got {got}")
+        raise ValueError(f"alpha must have shape (B, D) = ({'B' if shared else B}, {D1 - 1}), got {got}")
     if is_map:
         return basis[:, :, 0] + torch.einsum("bcdhw,bd->bchw", basis[:, :, 1:], alpha)
+    if shared:
+        return basis[None, ..., 0] + torch.einsum("ncd,bd->bnc", basis[..., 1:], alpha)
     return basis[..., 0] + torch.einsum("bncd,bd->bnc", basis[..., 1:], alpha)

@@ -93,6 +93,8 @@ def test_basis_map_and_points_agree_and_deform_is_eq1(nets):
     by_hand = basis_map[:, :, 0] + (basis_map[:, :, 1:] * alpha[:, None, :, None, None]).sum(2)
     assert torch.allclose(X, by_hand, atol=1e-6)
     assert torch.allclose(deform(basis_pts, alpha), X.permute(0, 2, 3, 1).reshape(2, 20, 3), atol=1e-6)
+    shared = B(points[0])  # (20, 3, 11): one set of points for the whole batch (the mask loss's sphere samples)
+    assert torch.allclose(deform(shared, alpha), deform(shared.expand(2, -1, -1, -1), alpha), atol=1e-6)
 
 
 def test_support_evaluates_the_mlps_only_there_with_the_same_values(nets):

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 from minic3dm import geometry
 from minic3dm.losses.maps import check_camera_model, check_intrinsics, check_masks, check_rotation, sample_at_pixels
+from minic3dm.nets import deform
 from minic3dm.validation import check_float
 
 
@@ -81,7 +82,7 @@ def mask_loss(basis_sphere: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, 
         if not isinstance(radius, int) or radius < 0:
             raise ValueError(f"radius must be an int >= 0, got {radius!r}")
 
-    X = basis_sphere[None, ..., 0] + torch.einsum("scd,bd->bsc", basis_sphere[..., 1:], alpha)  # (B, S, 3)
+    X = deform(basis_sphere, alpha)  # (B, S, 3), Eq. (1) at the sphere samples
     X_cam = X @ R.transpose(1, 2) + t[:, None]
     behind = torch.zeros_like(X_cam[..., 2], dtype=torch.bool)
     if camera_model == "perspective":
