@@ -237,7 +237,9 @@ class Category:
         the mesh itself exactly when the mesh is star-shaped about the centre (convex shapes, most
         blobby ones); otherwise whatever a ray meets before its last crossing is lost: a cup's
         inside, a through-hole, the inner faces of overlapping parts, a limb's side hidden from
-        the centre (``meshes.hull_loss`` measures it).
+        the centre (``meshes.hull_loss`` measures it). Casting the 2562 rays costs time in
+        proportion to the faces (about 10 s for 20k faces on one core): decimate a larger mesh
+        first.
 
         Args:
             mesh: a ``trimesh.Trimesh`` (load files with ``trimesh.load(path, process=False)``).
