@@ -32,14 +32,15 @@ import math
 import torch
 from torch import nn
 
+from minic3dm.validation import check_int, describe
+
 LUMINANCE = (0.299, 0.587, 0.114)
 """Rec. 601 weights of R, G, B in the luminance Y."""
 
 
 def _check_images(images: torch.Tensor, channels: int | None = None) -> None:
     if not isinstance(images, torch.Tensor) or images.dim() != 4 or not images.is_floating_point():
-        got = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
-        raise ValueError(f"images must be a float tensor of shape (B, C, H, W), got {got}")
+        raise ValueError(f"images must be a float tensor of shape (B, C, H, W), got {describe(images)}")
     if channels is not None and images.shape[1] != channels:
         raise ValueError(f"images must have {channels} channels, got {images.shape[1]}")
 
@@ -60,10 +61,8 @@ def blur_matrix(g: torch.Tensor, n: int) -> torch.Tensor:
     the border sample, which is what replicate padding does.
     """
     if not isinstance(g, torch.Tensor) or g.dim() != 1 or g.numel() % 2 == 0:
-        got = tuple(g.shape) if isinstance(g, torch.Tensor) else type(g).__name__
-        raise ValueError(f"g must be a 1D kernel of odd length 2r+1, got {got}")
-    if not (isinstance(n, int) and n >= 1):
-        raise ValueError(f"n must be an int >= 1, got {n!r}")
+        raise ValueError(f"g must be a 1D kernel of odd length 2r+1, got {describe(g)}")
+    check_int(n, "n", 1)
     r = g.numel() // 2
     taps = torch.arange(-r, r + 1, device=g.device)
     columns = (torch.arange(n, device=g.device)[:, None] + taps[None]).clamp(0, n - 1)  # (n, 2r+1)

@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from minic3dm.geometry import matrix_to_rotation_6d, rotation_6d_to_matrix
-from minic3dm.validation import check_float
+from minic3dm.validation import check_float, describe
 
 MAP_STRIDE = 2
 """Input pixels per map pixel along each axis: C3DM's maps are at the first backbone stage's resolution."""
@@ -354,14 +354,13 @@ def deform(basis: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
         points X, (B, 3, H', W') or (B, N, 3), in the viewpoint-free canonical frame.
     """
     if not isinstance(basis, torch.Tensor) or basis.dim() not in (3, 4, 5):
-        got = tuple(basis.shape) if isinstance(basis, torch.Tensor) else type(basis).__name__
-        raise ValueError(f"basis must have shape (B, 3, D+1, H', W'), (B, N, 3, D+1) or (N, 3, D+1), got {got}")
+        raise ValueError(f"basis must have shape (B, 3, D+1, H', W'), (B, N, 3, D+1) or (N, 3, D+1), "
+                         f"got {describe(basis)}")
     is_map, shared = basis.dim() == 5, basis.dim() == 3
     D1 = basis.shape[2] if is_map else basis.shape[-1]
     B = alpha.shape[0] if shared and isinstance(alpha, torch.Tensor) and alpha.dim() == 2 else basis.shape[0]
     if not isinstance(alpha, torch.Tensor) or tuple(alpha.shape) != (B, D1 - 1):
-        got = tuple(alpha.shape) if isinstance(alpha, torch.Tensor) else type(alpha).__name__
-        raise ValueError(f"alpha must have shape (B, D) = ({'B' if shared else B}, {D1 - 1}), got {got}")
+        raise ValueError(f"alpha must have shape (B, D) = ({'B' if shared else B}, {D1 - 1}), got {describe(alpha)}")
     if is_map:
         return basis[:, :, 0] + torch.einsum("bcdhw,bd->bchw", basis[:, :, 1:], alpha)
     if shared:

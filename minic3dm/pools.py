@@ -5,9 +5,10 @@ dicts), their teacher targets ``alpha*``, ``R*`` and a ``BatchSampler`` over the
 either the training set with the teacher's own fit, or (``fresh_pool``) samples newly rendered
 by a ``fresh_source`` with targets from ``teacher.lift`` (``teacher.predict`` on their keypoints).
 ``FreshPools`` serves the numbered fresh pools of a run and renders the next one in a
-background thread while the current one trains (rendering and lifting took ~25% of a
-1-thread step). A ``PoolCache`` keeps the lifted pools for the next run that trains on the
-same ones (a benchmark's ablations), so that each pool is rendered and lifted once.
+background thread while the current one trains, since rendering and lifting are a sizeable
+share of a step (``benchmarks/RESULTS.md``, "Design choices"). A ``PoolCache`` keeps the lifted
+pools for the next run that trains on the same ones (a benchmark's ablations), so that each pool
+is rendered and lifted once.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import torch
 
 from minic3dm.sampling import BatchSampler, check_samples, collate, instance_ids, inverse_propensity_weights
 from minic3dm.teacher import lift
+from minic3dm.validation import check_int
 
 FRESH_SEED_BASE = 10**9
 """Fresh pools are rendered with seeds from here up (``fresh_seed``); keep held-out sets
@@ -173,8 +175,7 @@ class FreshPools:
     def get(self, refresh: int, prefetch: bool = True) -> TrainingPool:
         """Pool number ``refresh`` (>= 0); with ``prefetch``, starts rendering ``refresh + 1``
         (pass False for the last pool of a run, so that nothing is rendered in vain)."""
-        if isinstance(refresh, bool) or not (isinstance(refresh, int) and refresh >= 0):
-            raise ValueError(f"refresh must be an int >= 0, got {refresh!r}")
+        check_int(refresh, "refresh", 0)
         if self._next is not None and self._next[0] == refresh:
             pool = self._next[1].result()  # re-raises an error of the background render
         else:

@@ -51,6 +51,7 @@ from minic3dm.model import C3DMConfig
 from minic3dm.nrsfm import C3DPOConfig, C3DPOResult
 from minic3dm.teacher import fit_teacher
 from minic3dm.train import TrainConfig, default_model_config
+from minic3dm.validation import check_int, is_int
 
 FEATURES = ("filterbank", "photometric")
 
@@ -93,7 +94,7 @@ class Recipe:
     demo_steps: int = 700
 
     def __post_init__(self):
-        if not isinstance(self.n_basis, int) or isinstance(self.n_basis, bool) or self.n_basis < 0:
+        if not (is_int(self.n_basis) and self.n_basis >= 0):
             raise ValueError(f"n_basis must be an int >= 0 (0: a rigid teacher), got {self.n_basis!r}")
         if not isinstance(self.weights, LossWeights):
             raise ValueError(f"weights must be a LossWeights, got {type(self.weights).__name__}")
@@ -105,9 +106,7 @@ class Recipe:
         if self.fresh_pool and self.name is None:
             raise ValueError("fresh_pool needs a synthetic category (name) to render from")
         for key in ("fresh_pool", "fresh_every", "predict_refine_steps", "n_train", "steps", "demo_steps"):
-            value = getattr(self, key)
-            if not isinstance(value, int) or isinstance(value, bool) or value < (0 if key == "fresh_pool" else 1):
-                raise ValueError(f"{key} must be an int >= {0 if key == 'fresh_pool' else 1}, got {value!r}")
+            check_int(getattr(self, key), key, 0 if key == "fresh_pool" else 1)
 
     def with_weights(self, **changes) -> "Recipe":
         """The recipe with some ``LossWeights`` fields changed (an ablation: ``w_percep=0``)."""

@@ -33,7 +33,7 @@ import torch
 from minic3dm.geometry import CAMERA_MODELS
 from minic3dm.losses.maps import resize_mask
 from minic3dm.nets import map_size
-from minic3dm.validation import check_camera_intrinsics, check_float
+from minic3dm.validation import check_camera_intrinsics, check_float, check_int
 
 REQUIRED_KEYS = ("image", "mask", "keypoints", "keypoint_visibility", "intrinsics", "camera")
 
@@ -93,8 +93,7 @@ def inverse_propensity_weights(R: torch.Tensor, bins: int = 16) -> torch.Tensor:
     Returns:
         (N,) float64 weights with mean 1 (each non-empty bin gets total weight N / n_nonempty).
     """
-    if not isinstance(bins, int) or bins < 1:
-        raise ValueError(f"bins must be an int >= 1, got {bins!r}")
+    check_int(bins, "bins", 1)
     a = azimuths(R, up_axis(R))
     index = ((a + math.pi) / (2 * math.pi) * bins).long().clamp(0, bins - 1)  # (N,)
     p = torch.bincount(index, minlength=bins).double() / len(index)  # histogram density per bin

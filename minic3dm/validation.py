@@ -1,5 +1,8 @@
 """Checks shared by the public entry points: tensors, devices, integers, camera intrinsics.
 
+``check_int`` is the one integer check (``is_int`` its predicate), ``describe`` what a message
+says of a bad argument.
+
 Each check raises ``ValueError`` with a message that names the argument and what was
 expected, so that a bad option fails at the boundary instead of deep inside torch. It imports
 nothing of ours: it is the floor below ``minic3dm.geometry``. ``data_synth`` (which must not import
@@ -79,8 +82,7 @@ def check_point_weights(weights, B: int, N: int, like: torch.Tensor) -> torch.Te
     """Validates visibility weights (B, N) of B sets of N points (finite, >= 0, a positive entry
     per set) and returns them in the dtype of ``like``."""
     if not isinstance(weights, torch.Tensor) or tuple(weights.shape) != (B, N):
-        got = tuple(weights.shape) if isinstance(weights, torch.Tensor) else type(weights).__name__
-        raise ValueError(f"weights must have shape (B, N) = ({B}, {N}), got {got}")
+        raise ValueError(f"weights must have shape (B, N) = ({B}, {N}), got {describe(weights)}")
     weights = weights.to(like.dtype)
     if not torch.isfinite(weights).all() or (weights < 0).any():
         raise ValueError("weights must be finite and >= 0")
@@ -94,6 +96,20 @@ def is_int(value) -> bool:
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
+def check_int(value, name: str, minimum: int = 0, *, optional: bool = False) -> None:
+    """Raises ValueError naming ``name`` unless ``value`` is an int >= ``minimum`` (``is_int``: a
+    bool is refused), or None where ``optional``."""
+    if optional and value is None:
+        return
+    if not (is_int(value) and value >= minimum):
+        raise ValueError(f"{name} must be {'None or ' if optional else ''}an int >= {minimum}, got {value!r}")
+
+
+def describe(x) -> str:
+    """What an error message says of a bad argument: a tensor's shape, ``(3, 4)``, else its type's name."""
+    return str(tuple(x.shape)) if isinstance(x, torch.Tensor) else type(x).__name__
+
+
 def is_real(value) -> bool:
     """True for finite Python and numpy reals, False for bools, NaN and infinities."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and abs(float(value)) < float("inf")
@@ -105,8 +121,7 @@ def check_camera_intrinsics(K: torch.Tensor, name: str = "intrinsics") -> None:
     focal lengths, hence invertible (the perspective rays and the orthographic unprojection
     apply ``K^-1``)."""
     if not isinstance(K, torch.Tensor) or K.dim() < 2 or tuple(K.shape[-2:]) != (3, 3):
-        got = tuple(K.shape) if isinstance(K, torch.Tensor) else type(K).__name__
-        raise ValueError(f"{name} must be a (3, 3) tensor, got {got}")
+        raise ValueError(f"{name} must be a (3, 3) tensor, got {describe(K)}")
     if K.dtype == torch.bool or K.is_complex():
         raise ValueError(f"{name} must be a real tensor, got {K.dtype}")
     if not torch.isfinite(K).all():

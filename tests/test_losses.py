@@ -3,6 +3,7 @@
 The tiny setting used throughout: a 4 x 4 input image and 2 x 2 maps, so map pixel
 [i', j'] has its centre at input pixel (2 j' + 1, 2 i' + 1).
 """
+import inspect
 import math
 
 import numpy as np
@@ -15,7 +16,9 @@ from minic3dm.losses import (LossWeights, emb_align_loss, map_pixel_centres, mas
                              naive_perspective_reprojection_loss, prior_loss, ray_projection_loss, relaxed_mask,
                              reprojection_loss, resize_mask, sample_at_pixels, sample_sphere, texture_loss,
                              total_loss)
-from minic3dm.losses.reprojection import solve_translation
+from minic3dm.losses.emb_align import _emb_align_loss
+from minic3dm.losses.min_k import _min_k_perceptual_loss
+from minic3dm.losses.reprojection import _ray_projection_loss, _reprojection_loss, solve_translation
 from minic3dm.nets import TextureMLP
 
 
@@ -384,14 +387,18 @@ def test_bad_inputs_raise_named_errors():
 
 
 def test_unchecked_losses_compute_the_same_values():
-    """``check=False`` (the training loop's trusted path) skips the argument checks only."""
+    """The kernels the training step calls (``_min_k_perceptual_loss`` for ``min_k_perceptual_loss``,
+    ...) skip the argument checks only; no public loss takes a ``check`` flag."""
     args = min_k_setup(False)
-    assert min_k_perceptual_loss(**args, check=False) == min_k_perceptual_loss(**args)
+    kernel_args = {"k": 6, "allowed": None, **args, "n_pixels": None, "generator": None}
+    assert _min_k_perceptual_loss(**kernel_args) == min_k_perceptual_loss(**args)
     X, R = as_map(torch.randn(4, 3, generator=torch.Generator().manual_seed(0))), torch.eye(3)[None]
-    for fn in (reprojection_loss, ray_projection_loss):
-        assert torch.equal(fn(X, R, TOP, K4, check=False).loss, fn(X, R, TOP, K4).loss)
+    for public, kernel in ((reprojection_loss, _reprojection_loss), (ray_projection_loss, _ray_projection_loss)):
+        assert torch.equal(kernel(X, R, TOP, K4, 1.0, None).loss, public(X, R, TOP, K4, 1.0).loss)
     kappa = torch.nn.functional.normalize(X, dim=1)
-    assert emb_align_loss(kappa, R, TOP, check=False) == emb_align_loss(kappa, R, TOP)
+    assert _emb_align_loss(kappa, R, TOP) == emb_align_loss(kappa, R, TOP)
+    for fn in (prior_loss, mask_loss, texture_loss, min_k_perceptual_loss, reprojection_loss, emb_align_loss):
+        assert "check" not in inspect.signature(fn).parameters, fn.__name__
 
 
 def plane_scene(camera_model, angles, tilts, H=32):

@@ -55,6 +55,7 @@ from scipy import ndimage
 from data_synth.raster import rasterize
 from minic3dm.geometry import procrustes
 from minic3dm.model import upsample_maps
+from minic3dm.validation import check_int, describe
 
 from .pointclouds import normalise_gt_points, sample_mesh_points
 
@@ -62,7 +63,7 @@ from .pointclouds import normalise_gt_points, sample_mesh_points
 def _rotations(R, name: str = "R") -> torch.Tensor:
     if not isinstance(R, torch.Tensor) or R.dim() != 3 or tuple(R.shape[1:]) != (3, 3):
         raise ValueError(f"{name} must be a tensor of shape (B, 3, 3), got "
-                         f"{tuple(R.shape) if isinstance(R, torch.Tensor) else type(R).__name__}")
+                         f"{describe(R)}")
     return R.detach().float().cpu()
 
 
@@ -144,7 +145,7 @@ def fill_missing(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """
     if not isinstance(depth, torch.Tensor) or depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"depth must be a tensor of shape (B, 1, H, W), got "
-                         f"{tuple(depth.shape) if isinstance(depth, torch.Tensor) else type(depth).__name__}")
+                         f"{describe(depth)}")
     if not isinstance(mask, torch.Tensor) or mask.shape != depth.shape or mask.dtype != torch.bool:
         raise ValueError(f"mask must be a bool tensor of shape {tuple(depth.shape)}")
     d = depth.detach().cpu().numpy()
@@ -231,8 +232,7 @@ def rigid_teacher(teacher) -> RigidTeacher:
 
 
 def _batches(model, images: torch.Tensor, masks: torch.Tensor, batch: int, intrinsics: torch.Tensor | None = None):
-    if not isinstance(batch, int) or batch < 1:
-        raise ValueError(f"batch must be an int >= 1, got {batch!r}")
+    check_int(batch, "batch", 1)
     if intrinsics is not None and tuple(intrinsics.shape) not in ((3, 3), (images.shape[0], 3, 3)):
         raise ValueError(f"intrinsics must be None, (3, 3) or (B, 3, 3) with B = {images.shape[0]}, "
                          f"got {tuple(intrinsics.shape)}")

@@ -34,6 +34,7 @@ import torch
 
 from minic3dm.geometry import rotation_angle
 from minic3dm.teacher import lift
+from minic3dm.validation import check_int
 
 from .alignment import ICPSettings, align_for_pcl
 from .baselines import c3dm_clouds, c3dm_predictions, gt_cloud, mean_shape_depth, teacher_frame, template_points
@@ -96,11 +97,8 @@ class Protocol:
 
     def __post_init__(self):
         for name in ("n_test", "n_align", "bank_images", "points", "n_init", "batch"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"Protocol.{name} must be an int >= 1, got {value!r}")
-        if not isinstance(self.pcl_images, int) or self.pcl_images < 0:
-            raise ValueError(f"Protocol.pcl_images must be an int >= 0, got {self.pcl_images!r}")
+            check_int(getattr(self, name), f"Protocol.{name}", 1)
+        check_int(self.pcl_images, "Protocol.pcl_images", 0)
         if not 0.0 < self.test_fraction < 1.0:
             raise ValueError(f"Protocol.test_fraction must be in (0, 1), got {self.test_fraction!r}")
         if F_AT not in self.thresholds:

@@ -7,7 +7,7 @@ import math
 import torch
 
 from minic3dm.geometry.penalties import pseudo_huber
-from minic3dm.validation import check_float
+from minic3dm.validation import check_float, check_int
 
 
 def _hat(omega: torch.Tensor) -> torch.Tensor:
@@ -156,8 +156,7 @@ def random_rotations(n: int, generator: torch.Generator | None = None, dtype=tor
     Returns:
         (n, 3, 3) rotation matrices.
     """
-    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-        raise ValueError(f"n must be a non-negative int, got {n!r}")
+    check_int(n, "n", 0)
     q = torch.randn(n, 4, generator=generator, dtype=dtype, device=device)
     return _quaternion_to_matrix(q / torch.linalg.vector_norm(q, dim=-1, keepdim=True))
 

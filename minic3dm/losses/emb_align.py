@@ -11,7 +11,7 @@ from minic3dm.losses.maps import check_masks, check_rotation, resize_mask
 from minic3dm.validation import check_float
 
 
-def emb_align_loss(kappa: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, *, check: bool = True) -> torch.Tensor:
+def emb_align_loss(kappa: torch.Tensor, R: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
     """Eq. (8): ``L_emb-align = [0 0 1] R kbar / |kbar|``, kbar the mean of kappa over the mask.
 
     The visible half of the surface faces the camera (camera-frame ``-z``), so rotating the
@@ -23,17 +23,19 @@ def emb_align_loss(kappa: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, *,
         kappa: (B, 3, H', W') canonical map on S^2.
         R: (B, 3, 3) predicted rotations.
         masks: (B, 1, H, W) bool object masks of the input images.
-        check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
-            inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
     Returns:
         () scalar, mean over the batch.
     """
-    if check:
-        check_float(kappa, "kappa", (None, 3, None, None), "(B, 3, H', W')")
-        check_rotation(R, kappa.shape[0])
-    small = check_masks(masks, kappa.shape[0], kappa.shape[-2:]) if check else resize_mask(masks, kappa.shape[-2:])
-    w = small.to(kappa.dtype)  # (B, 1, H', W')
+    check_float(kappa, "kappa", (None, 3, None, None), "(B, 3, H', W')")
+    check_rotation(R, kappa.shape[0])
+    check_masks(masks, kappa.shape[0], kappa.shape[-2:])
+    return _emb_align_loss(kappa, R, masks)
+
+
+def _emb_align_loss(kappa: torch.Tensor, R: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """``emb_align_loss`` on trusted arguments (the training step's)."""
+    w = resize_mask(masks, kappa.shape[-2:]).to(kappa.dtype)  # (B, 1, H', W')
     kbar = (kappa * w).sum((2, 3)) / w.sum((2, 3))  # (B, 3)
     direction = F.normalize(kbar, dim=-1, eps=1e-8)
     return (R[:, 2] * direction).sum(-1).mean()  # [0 0 1] R = third row of R

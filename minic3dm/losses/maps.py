@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from minic3dm.geometry import CAMERA_MODELS
-from minic3dm.validation import check_float
+from minic3dm.validation import check_float, describe
 
 
 def map_pixel_centres(map_size: tuple[int, int], image_size: tuple[int, int],
@@ -59,10 +59,10 @@ def sample_at_pixels(feature_map: torch.Tensor, y: torch.Tensor, image_size: tup
         (B, N, C) sampled values.
     """
     if not isinstance(feature_map, torch.Tensor) or feature_map.dim() != 4:
-        raise ValueError(f"feature_map must have shape (B, C, H', W'), got {_shape(feature_map)}")
+        raise ValueError(f"feature_map must have shape (B, C, H', W'), got {describe(feature_map)}")
     B = feature_map.shape[0]
     if not isinstance(y, torch.Tensor) or y.dim() != 3 or y.shape[0] != B or y.shape[2] != 2:
-        raise ValueError(f"y must have shape (B, N, 2) with B = {B}, got {_shape(y)}")
+        raise ValueError(f"y must have shape (B, N, 2) with B = {B}, got {describe(y)}")
     H, W = image_size
     scale = torch.tensor([2.0 / W, 2.0 / H], dtype=y.dtype, device=y.device)
     grid = (y * scale - 1).to(feature_map.dtype)[:, :, None]  # (B, N, 1, 2)
@@ -78,10 +78,6 @@ def flatten_map(x: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------- checks
 
 
-def _shape(x) -> str:
-    return str(tuple(x.shape)) if isinstance(x, torch.Tensor) else type(x).__name__
-
-
 def check_masks(masks, B: int, map_size: tuple[int, int] | None = None) -> torch.Tensor:
     """Validates masks (B, 1, H, W) bool and returns them at map resolution, (B, 1, H', W')
     (``map_size`` None: at the input resolution).
@@ -90,7 +86,7 @@ def check_masks(masks, B: int, map_size: tuple[int, int] | None = None) -> torch
     undefined, and an empty mask usually means a broken sample.
     """
     if not isinstance(masks, torch.Tensor) or masks.dim() != 4 or masks.shape[:2] != (B, 1):
-        raise ValueError(f"masks must have shape (B, 1, H, W) with B = {B}, got {_shape(masks)}")
+        raise ValueError(f"masks must have shape (B, 1, H, W) with B = {B}, got {describe(masks)}")
     if masks.dtype != torch.bool:
         raise ValueError(f"masks must be a bool tensor, got {masks.dtype}")
     map_size = tuple(masks.shape[-2:]) if map_size is None else tuple(map_size)

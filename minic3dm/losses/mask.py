@@ -12,14 +12,16 @@ import torch.nn.functional as F
 from minic3dm import geometry
 from minic3dm.losses.maps import check_camera_model, check_intrinsics, check_masks, check_rotation, sample_at_pixels
 from minic3dm.nets import deform
-from minic3dm.validation import check_float
+from minic3dm.validation import check_float, check_int
+
+MIN_DEPTH = 1e-3
+"""Under perspective, sphere points at depths below this count as outside the mask."""
 
 
 def sample_sphere(n: int, generator: torch.Generator | None = None, dtype=torch.float32,
                   device=None) -> torch.Tensor:
     """n points uniform on S^2 (normalised Gaussians), (n, 3); the kappa samples of Eq. (9)."""
-    if not isinstance(n, int) or n <= 0:
-        raise ValueError(f"n must be a positive int, got {n!r}")
+    check_int(n, "n", 1)
     z = torch.randn(n, 3, generator=generator, dtype=dtype, device=device)
     return F.normalize(z, dim=-1, eps=1e-12)
 
@@ -48,7 +50,7 @@ def relaxed_mask(masks: torch.Tensor, radius: int, dtype=torch.float32) -> torch
 
 def mask_loss(basis_sphere: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
               masks: torch.Tensor, K: torch.Tensor, camera_model: str, radius: int = 2,
-              min_depth: float = 1e-3, *, check: bool = True) -> torch.Tensor:
+              min_depth: float = MIN_DEPTH) -> torch.Tensor:
     """Eq. (9): ``L_mask = int_{S^2} [[ pi(R B(kappa) [1; alpha] + t) not in Omega ]] dkappa``.
 
     The integral is the mean over sphere samples ``kappa_s`` (``sample_sphere``; the paper
@@ -63,25 +65,27 @@ def mask_loss(basis_sphere: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, 
         masks: (B, 1, H, W) bool object masks.
         K: (B, 3, 3) intrinsics in input pixels; camera_model: "orthographic" or "perspective".
         radius: relaxation band in pixels (``relaxed_mask``).
-        check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
-            inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
     Returns:
         () scalar in [0, 1], the mean fraction of the surface projecting outside the mask.
     """
-    if check:
-        check_float(basis_sphere, "basis_sphere", (None, 3, None), "(S, 3, D+1)")
-        D1 = basis_sphere.shape[-1]
-        check_float(alpha, "alpha", (None, D1 - 1), f"(B, D) with D = {D1 - 1}")
-        B = alpha.shape[0]
-        check_rotation(R, B)
-        check_float(t, "t", (B, 3), f"(B, 3) with B = {B}")
-        check_intrinsics(K, B)
-        check_camera_model(camera_model)
-        check_masks(masks, B)
-        if not isinstance(radius, int) or radius < 0:
-            raise ValueError(f"radius must be an int >= 0, got {radius!r}")
+    check_float(basis_sphere, "basis_sphere", (None, 3, None), "(S, 3, D+1)")
+    D1 = basis_sphere.shape[-1]
+    check_float(alpha, "alpha", (None, D1 - 1), f"(B, D) with D = {D1 - 1}")
+    B = alpha.shape[0]
+    check_rotation(R, B)
+    check_float(t, "t", (B, 3), f"(B, 3) with B = {B}")
+    check_intrinsics(K, B)
+    check_camera_model(camera_model)
+    check_masks(masks, B)
+    check_int(radius, "radius", 0)
+    return _mask_loss(basis_sphere, alpha, R, t, masks, K, camera_model, radius, min_depth)
 
+
+def _mask_loss(basis_sphere: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+               masks: torch.Tensor, K: torch.Tensor, camera_model: str, radius: int,
+               min_depth: float = MIN_DEPTH) -> torch.Tensor:
+    """``mask_loss`` on trusted arguments (the training step's)."""
     X = deform(basis_sphere, alpha)  # (B, S, 3), Eq. (1) at the sphere samples
     X_cam = X @ R.transpose(1, 2) + t[:, None]
     behind = torch.zeros_like(X_cam[..., 2], dtype=torch.bool)

@@ -14,8 +14,10 @@ import torch
 from minic3dm import geometry
 from minic3dm.losses.maps import (check_camera_model, check_eps, check_intrinsics, check_masks, check_rotation,
                                   flatten_map, map_pixel_centres, resize_mask, sample_at_pixels)
-from minic3dm.validation import check_float
+from minic3dm.validation import check_float, check_int
 
+MIN_DEPTH = 1e-3
+"""Perspective depths below this are clamped in the warps of Eq. (6)."""
 MIN_BATCH = 2
 """Images each process needs in a batch for this loss: it compares every image with the others of its batch."""
 
@@ -42,8 +44,8 @@ def _check_features(features, B: int) -> None:
 def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                           masks: torch.Tensor, features: list, K: torch.Tensor, camera_model: str,
                           k: int = 6, eps: float = 0.1, allowed: torch.Tensor | None = None,
-                          min_depth: float = 1e-3, n_pixels: int | None = None,
-                          generator: torch.Generator | None = None, *, check: bool = True) -> torch.Tensor:
+                          min_depth: float = MIN_DEPTH, n_pixels: int | None = None,
+                          generator: torch.Generator | None = None) -> torch.Tensor:
     """Eqs. (6-7): cross-image perceptual consistency, keeping the k best images per pixel.
 
     For each reference image i and other image j, each mask pixel y of i is warped into j,
@@ -73,42 +75,45 @@ def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch
             reference i (e.g. False for the same instance); the diagonal is always excluded.
         n_pixels: mask pixels sampled per reference (None: every mask pixel, exactly).
         generator: the source of those samples.
-        check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
-            inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
     Returns:
         () scalar.
     """
-    if check:
-        check_eps(eps)
-        check_float(basis_map, "basis_map", (None, 3, None, None, None), "(B, 3, D+1, H', W')")
-        B, D1 = basis_map.shape[0], basis_map.shape[2]
-        check_float(alpha, "alpha", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
-        check_rotation(R, B)
-        check_float(t, "t", (B, 3), f"(B, 3) with B = {B}")
-        check_intrinsics(K, B)
-        check_camera_model(camera_model)
+    check_eps(eps)
+    check_float(basis_map, "basis_map", (None, 3, None, None, None), "(B, 3, D+1, H', W')")
+    B, D1 = basis_map.shape[0], basis_map.shape[2]
+    check_float(alpha, "alpha", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
+    check_rotation(R, B)
+    check_float(t, "t", (B, 3), f"(B, 3) with B = {B}")
+    check_intrinsics(K, B)
+    check_camera_model(camera_model)
+    check_masks(masks, B, basis_map.shape[-2:])
+    _check_features(features, B)
+    check_int(k, "k", 1)
+    if allowed is not None and (not isinstance(allowed, torch.Tensor) or tuple(allowed.shape) != (B, B)
+                                or allowed.dtype != torch.bool):
+        raise ValueError(f"allowed must be a bool tensor of shape (B, B) = ({B}, {B})")
+    check_int(n_pixels, "n_pixels", 1, optional=True)
+    return _min_k_perceptual_loss(basis_map, alpha, R, t, masks, features, K, camera_model, k, eps, allowed,
+                                  n_pixels, generator, min_depth)
+
+
+def _min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                           masks: torch.Tensor, features: list, K: torch.Tensor, camera_model: str, k: int,
+                           eps: float, allowed: torch.Tensor | None, n_pixels: int | None,
+                           generator: torch.Generator | None, min_depth: float = MIN_DEPTH) -> torch.Tensor:
+    """``min_k_perceptual_loss`` on trusted arguments (the training step's)."""
     B, _, D1, Hp, Wp = basis_map.shape
-    small = check_masks(masks, B, (Hp, Wp)) if check else resize_mask(masks, (Hp, Wp))
-    w = flatten_map(small)[..., 0].to(basis_map.dtype)  # (B, N)
-    if check:
-        _check_features(features, B)
-        if not isinstance(k, int) or k < 1:
-            raise ValueError(f"k must be an int >= 1, got {k!r}")
+    w = flatten_map(resize_mask(masks, (Hp, Wp)))[..., 0].to(basis_map.dtype)  # (B, N)
     eye = torch.eye(B, dtype=torch.bool, device=basis_map.device)
     if allowed is None:
         allowed = torch.ones_like(eye)
-    if check and (not isinstance(allowed, torch.Tensor) or tuple(allowed.shape) != (B, B)
-                  or allowed.dtype != torch.bool):
-        raise ValueError(f"allowed must be a bool tensor of shape (B, B) = ({B}, {B})")
     valid = allowed.to(eye.device) & ~eye  # (B_i, B_j)
     n_valid = valid.sum(1)
     if not (n_valid > 0).any():  # checked either way: it depends on the batch drawn
         raise ValueError("allowed: no reference image has another image it may be compared with "
                          "(a batch needs at least two comparable images)")
 
-    if check and n_pixels is not None and not (isinstance(n_pixels, int) and n_pixels >= 1):
-        raise ValueError(f"n_pixels must be None or an int >= 1, got {n_pixels!r}")
     image_size = tuple(masks.shape[-2:])
     basis = basis_map.permute(0, 3, 4, 1, 2).reshape(B, Hp * Wp, 3, D1)  # (B_i, H'W', 3, D+1)
     y_ref = map_pixel_centres((Hp, Wp), image_size, basis_map.dtype, basis_map.device).expand(B, -1, -1)
@@ -132,12 +137,12 @@ def min_k_perceptual_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch
         d = d + geometry.pseudo_huber(f_warp - f_ref[None], eps, check=False)  # (B_j, B_i, N)
     d = (d / len(features)).transpose(0, 1)  # (B_i, B_j, N)
 
-    per_pixel = min_k_mean(d, k, valid, check=False)  # (B_i, N)
+    per_pixel = _min_k_mean(d, k, valid)  # (B_i, N)
     per_image = (per_pixel * w).sum(1) / w.sum(1)
     return per_image[n_valid > 0].mean()
 
 
-def min_k_mean(d: torch.Tensor, k: int, valid: torch.Tensor, *, check: bool = True) -> torch.Tensor:
+def min_k_mean(d: torch.Tensor, k: int, valid: torch.Tensor) -> torch.Tensor:
     """Eq. (7)'s selection: per reference pixel, the mean of the k smallest allowed distances.
 
     ``k_i = min(k, number of valid j)``; a reference with no valid j gets 0 (callers leave
@@ -147,17 +152,19 @@ def min_k_mean(d: torch.Tensor, k: int, valid: torch.Tensor, *, check: bool = Tr
         d: (B_i, B_j, N) distance of each reference pixel to its warp into each other image.
         k: images kept per pixel, >= 1.
         valid: (B_i, B_j) bool, which other images j each reference i may use.
-        check: validate the arguments (``min_k_perceptual_loss`` passes False: it has).
 
     Returns:
         (B_i, N).
     """
-    if check:
-        check_float(d, "d", (None, None, None), "(B_i, B_j, N)")
-        if not isinstance(k, int) or k < 1:
-            raise ValueError(f"k must be an int >= 1, got {k!r}")
-        if not isinstance(valid, torch.Tensor) or valid.dtype != torch.bool or tuple(valid.shape) != tuple(d.shape[:2]):
-            raise ValueError(f"valid must be a bool tensor of shape (B_i, B_j) = {tuple(d.shape[:2])}")
+    check_float(d, "d", (None, None, None), "(B_i, B_j, N)")
+    check_int(k, "k", 1)
+    if not isinstance(valid, torch.Tensor) or valid.dtype != torch.bool or tuple(valid.shape) != tuple(d.shape[:2]):
+        raise ValueError(f"valid must be a bool tensor of shape (B_i, B_j) = {tuple(d.shape[:2])}")
+    return _min_k_mean(d, k, valid)
+
+
+def _min_k_mean(d: torch.Tensor, k: int, valid: torch.Tensor) -> torch.Tensor:
+    """``min_k_mean`` on trusted arguments."""
     n_valid = valid.sum(1)  # (B_i,)
     d = torch.where(valid[..., None], d, torch.full_like(d, float("inf")))
     best = d.topk(min(k, d.shape[1]), dim=1, largest=False).values  # (B_i, k_max, N)

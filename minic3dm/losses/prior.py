@@ -12,20 +12,18 @@ import torch
 
 from minic3dm.geometry import pseudo_huber, rotation_distance, rotation_pseudo_huber
 from minic3dm.losses.maps import check_eps, check_rotation, sample_at_pixels
-from minic3dm.validation import check_float
+from minic3dm.validation import check_float, describe
 
 
 def _check_keypoints(keypoints, visibility, B: int, image_size: tuple[int, int]) -> int:
     """Validates keypoints (B, K, 2) and visibility (B, K) bool; returns K."""
     if not isinstance(keypoints, torch.Tensor) or keypoints.dim() != 3 or keypoints.shape[0] != B \
             or keypoints.shape[2] != 2 or not keypoints.is_floating_point():
-        got = tuple(keypoints.shape) if isinstance(keypoints, torch.Tensor) else type(keypoints).__name__
-        raise ValueError(f"keypoints must be a float tensor of shape (B, K, 2) with B = {B}, got {got}")
+        raise ValueError(f"keypoints must be a float tensor of shape (B, K, 2) with B = {B}, got {describe(keypoints)}")
     K = keypoints.shape[1]
     if not isinstance(visibility, torch.Tensor) or tuple(visibility.shape) != (B, K) \
             or visibility.dtype != torch.bool:
-        got = tuple(visibility.shape) if isinstance(visibility, torch.Tensor) else type(visibility).__name__
-        raise ValueError(f"visibility must be a bool tensor of shape (B, K) = ({B}, {K}), got {got}")
+        raise ValueError(f"visibility must be a bool tensor of shape (B, K) = ({B}, {K}), got {describe(visibility)}")
     H, W = image_size
     x, y = keypoints[..., 0], keypoints[..., 1]
     inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)  # False for NaN too
@@ -39,7 +37,7 @@ def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
                keypoints: torch.Tensor, visibility: torch.Tensor, basis_star: torch.Tensor,
                alpha_star: torch.Tensor, R_star: torch.Tensor, image_size: tuple[int, int],
                w_alpha: float = 1.0, w_R: float = 1.0, eps: float = 0.1, w_basis: float = 1.0,
-               eps_R: float | None = None, *, check: bool = True) -> torch.Tensor:
+               eps_R: float | None = None) -> torch.Tensor:
     """Eq. (4): ``L_pr = w_basis/|V*| sum_{k in V*} ||B(Phi(y_k)) - B*_k||_eps
     + w_alpha ||alpha - alpha*||_eps + w_R d_eps(R, R*)``.
 
@@ -62,24 +60,30 @@ def prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
         eps: pseudo-Huber threshold of the basis and alpha terms (canonical units).
         w_basis: weight of the basis term, 1 in the paper; 0 is Table 1's "no basis" ablation.
         eps_R: None for App. D's rotation distance, else the angle's pseudo-Huber threshold (radians).
-        check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
-            inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
     Returns:
         () scalar, mean over the batch.
     """
-    if check:
-        check_eps(eps)
-        if eps_R is not None:
-            check_eps(eps_R, "eps_R")
-        check_float(basis_map, "basis_map", (None, 3, None, None, None), "(B, 3, D+1, H', W')")
-        B, D1 = basis_map.shape[0], basis_map.shape[2]
-        check_float(alpha, "alpha", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
-        check_float(alpha_star, "alpha_star", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
-        check_rotation(R, B)
-        check_rotation(R_star, B, "R_star")
-        K = _check_keypoints(keypoints, visibility, B, image_size)
-        check_float(basis_star, "basis_star", (B, K, 3, D1), f"(B, K, 3, D+1) = ({B}, {K}, 3, {D1})")
+    check_eps(eps)
+    if eps_R is not None:
+        check_eps(eps_R, "eps_R")
+    check_float(basis_map, "basis_map", (None, 3, None, None, None), "(B, 3, D+1, H', W')")
+    B, D1 = basis_map.shape[0], basis_map.shape[2]
+    check_float(alpha, "alpha", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
+    check_float(alpha_star, "alpha_star", (B, D1 - 1), f"(B, D) = ({B}, {D1 - 1})")
+    check_rotation(R, B)
+    check_rotation(R_star, B, "R_star")
+    K = _check_keypoints(keypoints, visibility, B, image_size)
+    check_float(basis_star, "basis_star", (B, K, 3, D1), f"(B, K, 3, D+1) = ({B}, {K}, 3, {D1})")
+    return _prior_loss(basis_map, alpha, R, keypoints, visibility, basis_star, alpha_star, R_star, image_size,
+                       w_alpha, w_R, eps, w_basis, eps_R)
+
+
+def _prior_loss(basis_map: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor, keypoints: torch.Tensor,
+                visibility: torch.Tensor, basis_star: torch.Tensor, alpha_star: torch.Tensor, R_star: torch.Tensor,
+                image_size: tuple[int, int], w_alpha: float, w_R: float, eps: float, w_basis: float,
+                eps_R: float | None) -> torch.Tensor:
+    """``prior_loss`` on trusted arguments (the training step's)."""
     D1 = basis_map.shape[2]
 
     loss = basis_map.new_zeros(())

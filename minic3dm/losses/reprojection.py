@@ -40,17 +40,20 @@ class ProjectionLoss(NamedTuple):
     t: torch.Tensor
 
 
-def _pose_inputs(X, R, masks, K, check: bool, t: torch.Tensor | None = None):
-    """Validates (if ``check``) and flattens: X_rot (B, N, 3), pixel centres y (B, N, 2), mask weights (B, N)."""
-    if check:
-        check_float(X, "X", (None, 3, None, None), "(B, 3, H', W')")
-        check_rotation(R, X.shape[0])
-        check_intrinsics(K, X.shape[0])
-        if t is not None:
-            check_float(t, "t", (X.shape[0], 3), f"(B, 3) with B = {X.shape[0]}")
+def _check_pose(X, R, masks, K, t: torch.Tensor | None = None) -> None:
+    """The projection losses' named errors."""
+    check_float(X, "X", (None, 3, None, None), "(B, 3, H', W')")
+    check_rotation(R, X.shape[0])
+    check_intrinsics(K, X.shape[0])
+    if t is not None:
+        check_float(t, "t", (X.shape[0], 3), f"(B, 3) with B = {X.shape[0]}")
+    check_masks(masks, X.shape[0], X.shape[-2:])
+
+
+def _pose_inputs(X, R, masks, K):
+    """Flattens: X_rot (B, N, 3), pixel centres y (B, N, 2), mask weights (B, N)."""
     B, _, Hp, Wp = X.shape
-    small = check_masks(masks, B, (Hp, Wp)) if check else resize_mask(masks, (Hp, Wp))
-    w = flatten_map(small)[..., 0].to(X.dtype)  # (B, N)
+    w = flatten_map(resize_mask(masks, (Hp, Wp)))[..., 0].to(X.dtype)  # (B, N)
     y = map_pixel_centres((Hp, Wp), masks.shape[-2:], X.dtype, X.device).expand(B, -1, -1)
     X_rot = flatten_map(X) @ R.transpose(1, 2)  # (B, N, 3)
     return X_rot, y, w
@@ -89,7 +92,7 @@ def _masked_mean(per_pixel: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
 
 def reprojection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: torch.Tensor,
-                      eps: float = 1.0, *, t: torch.Tensor | None = None, check: bool = True) -> ProjectionLoss:
+                      eps: float = 1.0, *, t: torch.Tensor | None = None) -> ProjectionLoss:
     """Eq. (5), orthographic camera: ``min_t sum_y || pi(R X(y) + t) - y ||_eps``, in pixels.
 
     The min over t is taken in least squares (the orthographic t of App. C, "Camera models":
@@ -104,15 +107,19 @@ def reprojection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: 
         eps: pseudo-Huber threshold, in pixels.
         t: (B, 3) the solved translation (``C3DMOutput.t``; its t_z is not read), or None to
             solve it here (with t_z = 0).
-        check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
-            inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
     Returns:
         ProjectionLoss(loss (), t (B, 3): the given t, or the one solved here).
     """
-    if check:
-        check_eps(eps)
-    X_rot, y, w = _pose_inputs(X, R, masks, K, check, t)
+    check_eps(eps)
+    _check_pose(X, R, masks, K, t)
+    return _reprojection_loss(X, R, masks, K, eps, t)
+
+
+def _reprojection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: torch.Tensor, eps: float,
+                       t: torch.Tensor | None) -> ProjectionLoss:
+    """``reprojection_loss`` on trusted arguments (the training step's)."""
+    X_rot, y, w = _pose_inputs(X, R, masks, K)
     if t is None:
         t = geometry.orthographic_translation(X_rot, geometry.unproject_orthographic(y, K, check=False), w,
                                               check=False)
@@ -121,7 +128,7 @@ def reprojection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: 
 
 
 def ray_projection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: torch.Tensor,
-                        eps: float = 0.05, *, t: torch.Tensor | None = None, check: bool = True) -> ProjectionLoss:
+                        eps: float = 0.05, *, t: torch.Tensor | None = None) -> ProjectionLoss:
     """App. C Eq. (16), perspective camera: ``sum_y || X_c(y) - (r(y)^T X_c(y)) r(y) ||_eps``.
 
     ``X_c = R X + t`` and ``r(y)`` is the unit ray through pixel y. The distance to the ray
@@ -135,15 +142,19 @@ def ray_projection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K
         K: (B, 3, 3) perspective intrinsics in input pixels.
         eps: pseudo-Huber threshold, in canonical units.
         t: (B, 3) the solved translation (``C3DMOutput.t``), or None to solve it here.
-        check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
-            inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
     Returns:
         ProjectionLoss(loss (), t (B, 3): the given t, or the one solved here).
     """
-    if check:
-        check_eps(eps)
-    X_rot, y, w = _pose_inputs(X, R, masks, K, check, t)
+    check_eps(eps)
+    _check_pose(X, R, masks, K, t)
+    return _ray_projection_loss(X, R, masks, K, eps, t)
+
+
+def _ray_projection_loss(X: torch.Tensor, R: torch.Tensor, masks: torch.Tensor, K: torch.Tensor, eps: float,
+                         t: torch.Tensor | None) -> ProjectionLoss:
+    """``ray_projection_loss`` on trusted arguments (the training step's)."""
+    X_rot, y, w = _pose_inputs(X, R, masks, K)
     rays = geometry.pixel_rays(y, K, check=False)  # (B, N, 3)
     if t is None:
         t = geometry.perspective_translation(X_rot, rays, w, check=False)
@@ -169,7 +180,8 @@ def naive_perspective_reprojection_loss(X: torch.Tensor, R: torch.Tensor, t: tor
         () scalar, mean over mask pixels and batch.
     """
     check_eps(eps)
-    X_rot, y, w = _pose_inputs(X, R, masks, K, check=True)
+    _check_pose(X, R, masks, K)
     check_float(t, "t", (X.shape[0], 3), f"(B, 3) with B = {X.shape[0]}")
+    X_rot, y, w = _pose_inputs(X, R, masks, K)
     y_hat = geometry.project_perspective(X_rot + t[:, None], K, check=False)
     return _masked_mean(geometry.pseudo_huber(y_hat - y, eps, check=False), w)

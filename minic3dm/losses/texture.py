@@ -25,8 +25,7 @@ def _masked_mean(per_pixel: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
 
 def texture_loss(texture_net: Callable, kappa: torch.Tensor, beta: torch.Tensor, images: torch.Tensor,
                  masks: torch.Tensor, extractor: FeatureExtractor, w_photo: float = 1.0,
-                 w_percep: float = 0.1, eps_photo: float = 0.1, eps_percep: float = 0.1, *,
-                 check: bool = True) -> torch.Tensor:
+                 w_percep: float = 0.1, eps_photo: float = 0.1, eps_percep: float = 0.1) -> torch.Tensor:
     """App. B Eq. (13): ``L_tex = w_photo L_photo + w_percep L_percep`` of ``I'(y) = C(kappa(y); beta)``.
 
     The texture network C renders the albedo at each map pixel from the **detached** canonical
@@ -44,22 +43,26 @@ def texture_loss(texture_net: Callable, kappa: torch.Tensor, beta: torch.Tensor,
         images: (B, 3, H, W) input images; masks: (B, 1, H, W) bool.
         extractor: images (B, 3, H', W') -> list of feature maps.
         w_photo, w_percep: App. F: 1 and 0.1. eps_photo, eps_percep: pseudo-Huber thresholds.
-        check: validate the arguments (named errors); ``train.loss_terms`` passes False, its
-            inputs being the model's outputs and a batch checked at ``train_c3dm``.
 
     Returns:
         () scalar.
     """
-    if check:
-        check_float(kappa, "kappa", (None, 3, None, None), "(B, 3, H', W')")
-        check_float(images, "images", (kappa.shape[0], 3, None, None), f"(B, 3, H, W) with B = {kappa.shape[0]}")
+    check_float(kappa, "kappa", (None, 3, None, None), "(B, 3, H', W')")
+    check_float(images, "images", (kappa.shape[0], 3, None, None), f"(B, 3, H, W) with B = {kappa.shape[0]}")
+    check_masks(masks, kappa.shape[0], kappa.shape[-2:])
+    check_eps(eps_photo, "eps_photo")
+    check_eps(eps_percep, "eps_percep")
+    if not (w_photo >= 0 and w_percep >= 0):
+        raise ValueError(f"w_photo and w_percep must be >= 0, got {w_photo!r}, {w_percep!r}")
+    return _texture_loss(texture_net, kappa, beta, images, masks, extractor, w_photo, w_percep, eps_photo, eps_percep)
+
+
+def _texture_loss(texture_net: Callable, kappa: torch.Tensor, beta: torch.Tensor, images: torch.Tensor,
+                  masks: torch.Tensor, extractor: FeatureExtractor, w_photo: float, w_percep: float,
+                  eps_photo: float, eps_percep: float) -> torch.Tensor:
+    """``texture_loss`` on trusted arguments (the training step's)."""
     B, _, Hp, Wp = kappa.shape
-    m = check_masks(masks, B, (Hp, Wp)) if check else resize_mask(masks, (Hp, Wp))  # (B, 1, H', W')
-    if check:
-        check_eps(eps_photo, "eps_photo")
-        check_eps(eps_percep, "eps_percep")
-        if not (w_photo >= 0 and w_percep >= 0):
-            raise ValueError(f"w_photo and w_percep must be >= 0, got {w_photo!r}, {w_percep!r}")
+    m = resize_mask(masks, (Hp, Wp))  # (B, 1, H', W')
     rendered = texture_net(kappa.detach(), beta)  # (B, 3, H', W')
     target = F.interpolate(images, size=(Hp, Wp), mode="area")
     mf = m[:, 0].to(rendered.dtype)

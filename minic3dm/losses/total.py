@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from minic3dm.losses.maps import check_camera_model
+from minic3dm.validation import check_int
 
 TERMS = ("pr", "repro", "percep", "emb_align", "mask", "tex")
 
@@ -55,8 +56,8 @@ class LossWeights:
             more than the batch: all). Ours: 4 of 10. They are the sampler's first draws: a
             random subset of the batch, though under inverse propensity weighted more towards
             rare viewpoints than the batch as a whole. L_tex trains C and, through beta, the
-            heads and trunk (no gradient into kappa); with all ten images it was a quarter of
-            a training step on the CPU.
+            heads and trunk (no gradient into kappa); on all ten it costs a large share of a
+            training step on the CPU (``benchmarks/RESULTS.md``, "Design choices").
         mask_radius: relaxation band of the mask loss, pixels (``relaxed_mask``). Ours: 2.
         mask_samples: sphere samples of Eq. (9). Paper: 1000.
     """
@@ -94,12 +95,9 @@ class LossWeights:
         for name in ("eps_pr", "eps_repro", "eps_ray", "eps_percep", "eps_photo"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if not (isinstance(self.k, int) and self.k >= 1):
-            raise ValueError(f"k must be an int >= 1, got {self.k!r}")
-        if self.percep_pixels is not None and not (isinstance(self.percep_pixels, int) and self.percep_pixels >= 1):
-            raise ValueError(f"percep_pixels must be None or an int >= 1, got {self.percep_pixels!r}")
-        if self.tex_images is not None and not (isinstance(self.tex_images, int) and self.tex_images >= 1):
-            raise ValueError(f"tex_images must be None or an int >= 1, got {self.tex_images!r}")
+        check_int(self.k, "k", 1)
+        check_int(self.percep_pixels, "percep_pixels", 1, optional=True)
+        check_int(self.tex_images, "tex_images", 1, optional=True)
 
     def term_weights(self, camera_model: str) -> dict[str, float]:
         """The weight of each term of Eq. (19) for this camera, keyed by ``TERMS``."""

@@ -25,14 +25,14 @@ from __future__ import annotations
 import torch
 
 from ..geometry import procrustes, rotation_angle
+from ..validation import describe
 
 
 def _prepare(pred, gt, visibility, min_visible: int = 1):
     """Validates the inputs; returns pred, gt (invisible entries zeroed) and a float mask."""
     for name, x in (("pred", pred), ("gt", gt)):
         if not torch.is_tensor(x) or x.ndim != 3 or x.shape[-1] != 3:
-            shape = tuple(x.shape) if torch.is_tensor(x) else type(x).__name__
-            raise ValueError(f"{name} must be a tensor of shape (N, K, 3), got {shape}.")
+            raise ValueError(f"{name} must be a tensor of shape (N, K, 3), got {describe(x)}.")
     if pred.shape != gt.shape:
         raise ValueError(
             f"pred and gt must have the same shape (N, K, 3), got {tuple(pred.shape)} and {tuple(gt.shape)}."
@@ -43,8 +43,7 @@ def _prepare(pred, gt, visibility, min_visible: int = 1):
         v = torch.ones(N, K, dtype=dtype, device=gt.device)
     else:
         if not torch.is_tensor(visibility) or tuple(visibility.shape) != (N, K):
-            shape = tuple(visibility.shape) if torch.is_tensor(visibility) else type(visibility).__name__
-            raise ValueError(f"visibility must have shape (N, K) = {(N, K)}, got {shape}.")
+            raise ValueError(f"visibility must have shape (N, K) = {(N, K)}, got {describe(visibility)}.")
         if visibility.is_floating_point() and torch.isnan(visibility).any():
             raise ValueError("visibility must not contain NaN.")
         v = (visibility.to(gt.device) > 0).to(dtype)
@@ -168,8 +167,7 @@ def rotation_error(R_pred: torch.Tensor, R_true: torch.Tensor, allow_mirror: boo
     """
     for name, R in (("R_pred", R_pred), ("R_true", R_true)):
         if not torch.is_tensor(R) or R.ndim != 3 or R.shape[1:] != (3, 3):
-            shape = tuple(R.shape) if torch.is_tensor(R) else type(R).__name__
-            raise ValueError(f"{name} must be a tensor of shape (N, 3, 3), got {shape}.")
+            raise ValueError(f"{name} must be a tensor of shape (N, 3, 3), got {describe(R)}.")
     if R_pred.shape != R_true.shape:
         raise ValueError(f"R_pred and R_true must have the same shape, got {tuple(R_pred.shape)} and "
                          f"{tuple(R_true.shape)}.")
@@ -201,8 +199,7 @@ def flat_depth_baseline(keypoints_2d: torch.Tensor, depth: float = 0.0) -> torch
         (N, K, 3) camera-frame points.
     """
     if not torch.is_tensor(keypoints_2d) or keypoints_2d.ndim != 3 or keypoints_2d.shape[-1] != 2:
-        shape = tuple(keypoints_2d.shape) if torch.is_tensor(keypoints_2d) else type(keypoints_2d).__name__
-        raise ValueError(f"keypoints_2d must be a tensor of shape (N, K, 2), got {shape}.")
+        raise ValueError(f"keypoints_2d must be a tensor of shape (N, K, 2), got {describe(keypoints_2d)}.")
     if not torch.isfinite(keypoints_2d).all():
         raise ValueError("keypoints_2d must be finite (no NaN or inf).")
     return torch.cat([keypoints_2d, torch.full_like(keypoints_2d[..., :1], depth)], dim=-1)

@@ -69,7 +69,7 @@ from minic3dm.model import C3DM, C3DMConfig, CameraSpec
 from minic3dm.pools import FreshPools, PoolCache, TrainingPool
 from minic3dm.sampling import check_samples
 from minic3dm.train.terms import loss_terms, step_terms
-from minic3dm.validation import check_device, is_int, is_real
+from minic3dm.validation import check_device, check_int, is_real
 
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}  # TrainConfig.dtype -> torch dtype
@@ -148,8 +148,7 @@ class TrainConfig:
     def __post_init__(self):
         if self.max_steps is None and self.max_minutes is None:
             raise ValueError("max_steps and max_minutes must not both be None (training would not stop)")
-        if self.max_steps is not None and not (is_int(self.max_steps) and self.max_steps >= 1):
-            raise ValueError(f"max_steps must be None or an int >= 1, got {self.max_steps!r}")
+        check_int(self.max_steps, "max_steps", 1, optional=True)
         if self.max_minutes is not None and not (is_real(self.max_minutes) and self.max_minutes > 0):
             raise ValueError(f"max_minutes must be None or a finite number > 0, got {self.max_minutes!r}")
         if not (is_real(self.lr) and self.lr > 0):
@@ -163,11 +162,9 @@ class TrainConfig:
         if self.features not in ("filterbank", "photometric"):
             raise ValueError(f"features must be 'filterbank' or 'photometric', got {self.features!r}")
         for name in ("batch_size", "fresh_every", "checkpoint_every", "azimuth_bins"):
-            if not (is_int(getattr(self, name)) and getattr(self, name) >= 1):
-                raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
+            check_int(getattr(self, name), name, 1)
         for name in ("fresh_pool", "seed"):
-            if not (is_int(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ValueError(f"{name} must be an int >= 0, got {getattr(self, name)!r}")
+            check_int(getattr(self, name), name, 0)
         for name in ("inverse_propensity", "progress"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")

@@ -12,8 +12,13 @@ from __future__ import annotations
 
 import torch
 
-from minic3dm.losses import (LossWeights, emb_align_loss, mask_loss, min_k_perceptual_loss, prior_loss,
-                             ray_projection_loss, reprojection_loss, sample_sphere, texture_loss)
+from minic3dm.losses import LossWeights, sample_sphere
+from minic3dm.losses.emb_align import _emb_align_loss
+from minic3dm.losses.mask import _mask_loss
+from minic3dm.losses.min_k import _min_k_perceptual_loss
+from minic3dm.losses.prior import _prior_loss
+from minic3dm.losses.reprojection import _ray_projection_loss, _reprojection_loss
+from minic3dm.losses.texture import _texture_loss
 from minic3dm.model import C3DM, C3DMOutput
 
 
@@ -33,40 +38,40 @@ def step_terms(model: C3DM, out: C3DMOutput, batch: dict, basis_star: torch.Tens
 
     The inputs are trusted: the batch comes from samples checked at ``train_c3dm``
     (``check_samples``), the teacher targets were checked there too, and ``out`` comes from
-    ``C3DM.forward``, which validates its own inputs; so the losses, and the networks B and C
-    they call, skip their argument checks (``check=False``). ``total_loss`` still refuses a
-    term that is not finite (a diverged step).
+    ``C3DM.forward``, which validates its own inputs; so the step calls the losses' unchecked
+    kernels (``_prior_loss`` for ``prior_loss``, ...), and the networks B and C skip their
+    argument checks. ``total_loss`` still refuses a term that is not finite (a diverged step).
     """
     images, masks, K, cam = batch["image"], batch["mask"], out.K, out.camera_model
     B = images.shape[0]
     w = weights.term_weights(cam)
     terms = {}
     if w["pr"]:
-        terms["pr"] = prior_loss(out.basis, out.alpha, out.R, batch["keypoints"], batch["keypoint_visibility"],
-                                 basis_star.expand(B, -1, -1, -1), batch["alpha_star"], batch["R_star"],
-                                 tuple(images.shape[-2:]), weights.w_alpha, weights.w_R, weights.eps_pr,
-                                 weights.w_basis, weights.eps_R, check=False)
+        terms["pr"] = _prior_loss(out.basis, out.alpha, out.R, batch["keypoints"], batch["keypoint_visibility"],
+                                  basis_star.expand(B, -1, -1, -1), batch["alpha_star"], batch["R_star"],
+                                  tuple(images.shape[-2:]), weights.w_alpha, weights.w_R, weights.eps_pr,
+                                  weights.w_basis, weights.eps_R)
     if w["repro"]:
-        repro = ray_projection_loss if cam == "perspective" else reprojection_loss
+        repro = _ray_projection_loss if cam == "perspective" else _reprojection_loss
         eps = weights.eps_ray if cam == "perspective" else weights.eps_repro
-        terms["repro"] = repro(out.X, out.R, masks, K, eps, t=out.t, check=False).loss  # t solved once, in forward
+        terms["repro"] = repro(out.X, out.R, masks, K, eps, out.t).loss  # t solved once, in forward
     if w["percep"]:
-        terms["percep"] = min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K, cam,
-                                                weights.k, weights.eps_percep, batch["allowed"],
-                                                n_pixels=weights.percep_pixels, generator=generator, check=False)
+        terms["percep"] = _min_k_perceptual_loss(out.basis, out.alpha, out.R, out.t, masks, extractor(images), K,
+                                                 cam, weights.k, weights.eps_percep, batch["allowed"],
+                                                 weights.percep_pixels, generator)
     if w["emb_align"]:
-        terms["emb_align"] = emb_align_loss(out.kappa, out.R, masks, check=False)
+        terms["emb_align"] = _emb_align_loss(out.kappa, out.R, masks)
     if w["mask"]:
         kappa_s = sample_sphere(weights.mask_samples, generator).to(images)
-        terms["mask"] = mask_loss(model.B(kappa_s, check=False), out.alpha, out.R, out.t, masks, K, cam,
-                                  weights.mask_radius, check=False)
+        terms["mask"] = _mask_loss(model.B(kappa_s, check=False), out.alpha, out.R, out.t, masks, K, cam,
+                                   weights.mask_radius)
     if w["tex"]:
         first = slice(weights.tex_images)  # the batch's first tex_images draws
         support = out.mask[first]  # C runs on the mask pixels only: texture_loss reads nothing else
         texture_net = lambda kappa, beta: model.C(kappa, beta, support=support, check=False)
-        terms["tex"] = texture_loss(texture_net, out.kappa[first], out.beta[first], images[first], masks[first],
-                                    extractor, weights.w_tex_photo, weights.w_tex_percep, weights.eps_photo,
-                                    weights.eps_percep, check=False)
+        terms["tex"] = _texture_loss(texture_net, out.kappa[first], out.beta[first], images[first], masks[first],
+                                     extractor, weights.w_tex_photo, weights.w_tex_percep, weights.eps_photo,
+                                     weights.eps_percep)
     return terms
 
 
