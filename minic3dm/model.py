@@ -111,10 +111,8 @@ class C3DMConfig:
             mean colour of the image over its mask and ``W`` a linear layer. The backbone's
             GroupNorm divides out each image's feature scale, and with it most of the object's
             colour, which is what ``beta`` has to carry; without this path ``beta`` collapses to
-            a constant and ``C`` paints every car in one mean colour. Measured with notebook 06's
-            setting (car, 32 x 32, 400 steps, 40 held-out cars): texture error 0.115-0.124 with
-            it (seeds 0-2), 0.159 without, as for one mean colour. False (the default) gives
-            App. A's heads.
+            a constant and ``C`` paints every car in one mean colour (``benchmarks/RESULTS.md``,
+            "Design choices"). False (the default) gives App. A's heads.
     """
 
     D: int = 10

@@ -323,8 +323,8 @@ def build_site(out: Path, notebooks: list[Path], timeout: int = 900, log=sys.std
 def _one_thread_by_default():
     """Kernels started inside inherit ``OMP_NUM_THREADS=1`` unless the caller's environment sets it.
 
-    On two cores shared with other jobs, torch's two threads wait for each other: notebook 03 ran
-    past 18 minutes with them, 166 s with one (``benchmarks/RESULTS.md``, "Course website").
+    On two cores shared with other jobs, torch's two threads wait for each other, and a notebook
+    runs several times slower than with one (``benchmarks/RESULTS.md``, "Design choices").
     """
     before = os.environ.get("OMP_NUM_THREADS")
     os.environ["OMP_NUM_THREADS"] = before or "1"
