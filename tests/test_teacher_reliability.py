@@ -49,10 +49,8 @@ def test_octahedral_rotations_are_the_cube_group():
 
 
 @pytest.mark.parametrize("perspective", [False, True])
-@pytest.mark.parametrize("n_keep", [24, 4])
-def test_pose_search_turns_wrong_frames_back(perspective, n_keep):
-    """Frames started a half or quarter turn away from their true pose come back; right ones stay,
-    also when only each frame's 4 best candidates after 10 steps are refined to the end."""
+def test_pose_search_turns_wrong_frames_back(perspective):
+    """Frames started a half or quarter turn away from their true pose come back; right ones stay."""
     g = torch.Generator().manual_seed(0)
     X = torch.randn(10, 3, generator=g)
     X = X - X.mean(0)
@@ -72,8 +70,7 @@ def test_pose_search_turns_wrong_frames_back(perspective, n_keep):
     def frame_loss(index, alpha, R):
         return reprojection_loss(X.expand(len(index), 10, 3), R, q[index], w[index], perspective, 0.01)
 
-    _, R_found, switched = search_poses(frame_loss, torch.zeros(60, 0), start, n_steps=40, lr=1e-2, n_keep=n_keep,
-                                        keep_after=10)
+    _, R_found, switched = search_poses(frame_loss, torch.zeros(60, 0), start, n_steps=40, lr=1e-2)
     angle = lambda R: torch.rad2deg(rotation_angle(R, R_true))  # the shape is the true one: no gauge
     assert angle(start)[wrong].min() > 60
     assert angle(R_found).max() < 10  # the search only settles candidates; the refinement after it converges

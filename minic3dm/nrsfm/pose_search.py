@@ -15,8 +15,7 @@ included, starts from the mean shape (``alpha = 0``): the frame's current ``alph
 to its current pose, and starting from it would favour that pose in the comparison. ``G`` acts in the *canonical* frame:
 ``R_n G X`` is the frame's view of the shape ``X`` turned by ``G`` first, so the set is the same
 whatever the frame's current pose. No ground truth is used: the loss is the reprojection loss
-the fit minimises. Most candidates are plainly wrong after a few steps, so only the
-``n_keep`` best of each frame's 24 are refined to the end (successive halving, one cut). Alternating this search with the joint refinement of the basis
+the fit minimises. Alternating this search with the joint refinement of the basis
 (``C3DPOConfig.n_pose_rounds``) lets the basis straighten once the frames are right.
 
 Measured on ``car`` (``benchmarks/RESULTS.md``, "NR-SFM reliability"): the teacher's rotation
@@ -49,7 +48,7 @@ def octahedral_rotations(dtype=torch.float32, device=None) -> torch.Tensor:
 
 
 def search_poses(frame_loss: Callable, alpha: torch.Tensor, R: torch.Tensor, n_steps: int, lr: float,
-                 chunk: int = 2048, n_keep: int = 24, keep_after: int = 0):
+                 chunk: int = 2048):
     """Every frame's best pose among the octahedral turns of its current one.
 
     Args:
@@ -60,8 +59,6 @@ def search_poses(frame_loss: Callable, alpha: torch.Tensor, R: torch.Tensor, n_s
             R: (N, 3, 3) current rotations.
         n_steps: Adam steps of per-candidate refinement (alpha and 6D rotation); lr: its rate.
         chunk: frames searched at once (24 candidates each).
-        n_keep, keep_after: after ``keep_after`` of the ``n_steps``, only each frame's ``n_keep``
-            candidates of lowest loss are refined further (the defaults keep all 24).
 
     Returns:
         alpha (N, D), R (N, 3, 3) of the winning candidates, and ``switched`` (N,) bool: the
@@ -75,43 +72,30 @@ def search_poses(frame_loss: Callable, alpha: torch.Tensor, R: torch.Tensor, n_s
         n = len(index)
         candidates = (R[index][:, None] @ G[None]).reshape(n * H, 3, 3)
         repeated = index.repeat_interleave(H)
-        a, Rc, kept, loss = _refine_candidates(frame_loss, repeated, torch.zeros_like(alpha[repeated]), candidates,
-                                               n_steps, lr, H, min(n_keep, H), keep_after)
-        pick = kept.gather(1, loss.argmin(1, keepdim=True))[:, 0]  # (n,) candidate index in [0, n H)
+        a, Rc, loss = _refine_candidates(frame_loss, repeated, torch.zeros_like(alpha[repeated]), candidates,
+                                         n_steps, lr)
+        best = loss.view(n, H).argmin(1)  # (n,)
+        pick = torch.arange(n, device=R.device) * H + best
         alphas.append(a[pick])
         Rs.append(Rc[pick])
-        switched.append(pick % H != 0)
+        switched.append(best != 0)
     return torch.cat(alphas), torch.cat(Rs), torch.cat(switched)
 
 
 def _refine_candidates(frame_loss: Callable, index: torch.Tensor, alpha: torch.Tensor, R: torch.Tensor,
-                       n_steps: int, lr: float, H: int, n_keep: int, keep_after: int):
-    """Adam on each candidate's alpha and 6D rotation, H candidates per frame (frame-major, M = n H);
-    after ``keep_after`` steps only the ``n_keep`` of lowest loss per frame take part.
-
-    Returns:
-        alpha (M, D), R (M, 3, 3), the kept candidates (n, n_keep) as indices into M, and
-        their final loss (n, n_keep).
-    """
+                       n_steps: int, lr: float):
+    """Adam on each candidate's alpha and 6D rotation; returns them and their final loss (M,)."""
     alpha = alpha.detach().clone().requires_grad_(True)
     d6 = matrix_to_rotation_6d(R.detach()).requires_grad_(True)
     optimizer = torch.optim.Adam([alpha, d6], lr=lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, max(n_steps, 1))
-    n = len(index) // H
-    kept = torch.arange(n * H, device=index.device).view(n, H)  # (n, H)
-    for step in range(n_steps):
-        active = kept.flatten()
-        loss = frame_loss(index[active], alpha[active], rotation_6d_to_matrix(d6[active], check=False))
-        if step == keep_after and n_keep < kept.shape[1]:
-            best = loss.detach().view(n, -1).topk(n_keep, dim=1, largest=False).indices  # (n, n_keep)
-            kept = kept.gather(1, best)
-            loss = loss.view(n, -1).gather(1, best)
+    for _ in range(n_steps):
+        loss = frame_loss(index, alpha, rotation_6d_to_matrix(d6, check=False))
         optimizer.zero_grad()
         loss.sum().backward()  # frames are independent: the sum's gradient is each frame's own
-        optimizer.step()  # the dropped candidates get no gradient and are never read again
+        optimizer.step()
         schedule.step()
     with torch.no_grad():
         R = rotation_6d_to_matrix(d6, check=False)
-        active = kept.flatten()
-        loss = frame_loss(index[active], alpha[active], R[active]).view(n, -1)
-    return alpha.detach(), R, kept, loss
+        loss = frame_loss(index, alpha, R)
+    return alpha.detach(), R, loss
