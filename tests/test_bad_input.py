@@ -429,14 +429,14 @@ def test_demo_caps_the_batch_size_at_the_training_set(source, capped, rendered, 
     """Own data trains on its training set, so the batch is capped at its size; synthetic data
     trains on the recipe's fresh pools (200 images), so 2 training images cap nothing."""
     torch.set_num_threads(1)
-    configs, train = [], demo.train_c3dm
+    configs, train = [], demo.fit_c3dm
 
     def train_then_stop(data, teacher, config, fresh_source=None):
         configs.append(config)
         assert len(train(data, teacher, config, fresh_source=fresh_source).history) == 1  # it trains
         raise Stop
 
-    monkeypatch.setattr(demo, "train_c3dm", train_then_stop)
+    monkeypatch.setattr(demo, "fit_c3dm", train_then_stop)
     small = ["--steps", "1", "--teacher-steps", "5", "--image-size", "32", "--out", str(tmp_path / "out")]
     if source == "data":
         save_user_dataset(make_dataset("sphere", 6, seed=0, image_size=32), tmp_path / "six")

@@ -43,14 +43,14 @@ def check_outputs(out, test, promised, transfer):
 
 
 def trained_runs(monkeypatch) -> list:
-    """Records (teacher, TrainConfig, fresh_source) of each ``train_c3dm`` call the demo makes."""
-    runs, train = [], demo.train_c3dm
+    """Records (teacher, TrainConfig, fresh_source) of each ``fit_c3dm`` call the demo makes."""
+    runs, train = [], demo.fit_c3dm
 
     def record(data, teacher, config, fresh_source=None):
         runs.append((teacher, config, fresh_source))
         return train(data, teacher, config, fresh_source=fresh_source)
 
-    monkeypatch.setattr(demo, "train_c3dm", record)
+    monkeypatch.setattr(demo, "fit_c3dm", record)
     return runs
 
 
@@ -101,7 +101,7 @@ def test_the_car_demo_trains_the_car_recipe(monkeypatch, tmp_path):
         pass
 
     runs = []
-    monkeypatch.setattr(demo, "train_c3dm", lambda data, teacher, config, fresh_source=None: runs.append(
+    monkeypatch.setattr(demo, "fit_c3dm", lambda data, teacher, config, fresh_source=None: runs.append(
         (teacher, config, fresh_source)) or (_ for _ in ()).throw(Stop()))
     with pytest.raises(Stop):
         demo.main(SMALL[:-4] + ["--teacher-steps", "10", "--out", str(tmp_path / "out")])  # no --steps: the budget
