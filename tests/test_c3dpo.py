@@ -3,6 +3,7 @@
 Thresholds were set from measurement (1 CPU thread, torch 2.13) with a margin, and are far
 below the flat-depth baseline that knows nothing about 3D; each comment states both numbers.
 """
+import dataclasses
 import math
 
 import pytest
@@ -12,7 +13,8 @@ from data_synth.dataset import make_dataset
 from data_synth.lowrank import random_lowrank_keypoints
 from minic3dm.geometry import project_perspective, unproject_orthographic
 from minic3dm.nrsfm.c3dpo import C3DPOConfig, C3DPOResult, fit_c3dpo
-from minic3dm.nrsfm.metrics import flat_depth_baseline, normalised_error
+from minic3dm.nrsfm.c3dpo_refine import converged
+from minic3dm.nrsfm.metrics import flat_depth_baseline, normalised_error, rotation_error
 
 SMALL = C3DPOConfig(n_basis=8, n_steps=300, n_refine_steps=500)
 
@@ -160,6 +162,35 @@ def test_predict_checks_camera_arguments():
         r.predict(d["keypoints"], d["visibility"], intrinsics=torch.eye(3))
     with pytest.raises(ValueError, match="keypoints"):
         r.predict(d["keypoints"][..., :1], d["visibility"])
+
+
+def test_converged_compares_the_means_of_two_windows():
+    assert not converged([1.0] * 99, 0.01, window=50)  # fewer than two windows
+    assert converged([1.0] * 100, 0.01, window=50)
+    assert not converged([2.0] * 50 + [1.0] * 50, 0.01, window=50)
+    assert converged([1.005] * 50 + [1.0] * 50, 0.01, window=50)
+    assert not converged([1.0] * 101, 0.01, window=50)  # checked every window steps only
+    assert not converged([1.0] * 100, 0.0, window=50)  # tol 0: never
+
+
+@pytest.mark.slow
+def test_refinement_stops_when_converged_at_the_same_accuracy():
+    # Perspective random views, 300 frames: each refinement round stopped on convergence (the
+    # default refine_tol) against every step (refine_tol 0). Measured: every step 1500 steps, R*
+    # error 2.420 deg, normalised error 0.0156; converged 800 steps, 2.420 deg, 0.0156.
+    # Thresholds: fewer than 0.7 x the steps, within 0.2 deg and 0.005.
+    y, K, X = _perspective_lowrank(300, seed=1)
+    R_true = random_lowrank_keypoints(n_frames=300, n_keypoints=12, n_modes=3, magnitude=0.2, seed=1)["R"]
+    config = C3DPOConfig(n_basis=3, n_steps=300, n_refine_steps=500)
+    fits = {tol: fit_c3dpo(y, None, camera=K, config=dataclasses.replace(config, refine_tol=tol), progress=False)
+            for tol in (0.0, config.refine_tol)}
+    steps = {tol: len(f.history["refine"]) for tol, f in fits.items()}
+    angle = {tol: rotation_error(f.R, R_true).mean().item() for tol, f in fits.items()}
+    error = {tol: normalised_error(f.keypoints_3d, X, flip=False, scale_align=True).mean().item()
+             for tol, f in fits.items()}
+    tol = config.refine_tol
+    assert steps[0.0] == 3 * 500 and steps[tol] < 0.7 * steps[0.0]
+    assert angle[tol] < angle[0.0] + 0.2 and error[tol] < error[0.0] + 0.005
 
 
 @pytest.mark.slow

@@ -29,9 +29,15 @@ projects onto the keypoints. Three stages:
 
 Handedness (``c3dpo_mirror``). A shape and its mirror image (depth negated) project alike under an orthographic
 camera and nearly alike under a weak perspective, and the rigid start fixes one of the two at
-random. Perspective fits therefore run from both (``C3DPOConfig.mirror_start``) and keep the lower
-loss; orthographic fits take the one in which the hidden keypoints lie behind the visible ones
-(``C3DPOConfig.hidden_behind``), because a keypoint is hidden by surface nearer the camera.
+random. Perspective fits therefore run from both (``C3DPOConfig.mirror_start``) and go on with
+the lower loss after the first pose search; orthographic fits take the one in which the hidden
+keypoints lie behind the visible ones (``C3DPOConfig.hidden_behind``), because a keypoint is
+hidden by surface nearer the camera.
+
+Cost. Each refinement round stops once its loss has converged (``C3DPOConfig.refine_tol``), the
+losing mirror start stops after the first pose search, and the refinement and the pose search
+read each frame's rays and translation matrix from ``Views`` instead of rebuilding them at every
+step. Stage 1, a fixed number of minibatch steps, is then about half of a fit.
 
 Units. Orthographic: the keypoints may be in any image-plane units (pixels with ``K = f I``
 are canonical units times f); the 3D points come back in those units, ``y = (R X)_xy + t_xy``,
@@ -54,7 +60,7 @@ from minic3dm.validation import check_device
 from .c3dpo_losses import network_input, translation
 from .c3dpo_mirror import hidden_in_front, mirror_depth, mirror_rotations
 from .c3dpo_net import C3DPOModel
-from .c3dpo_refine import refine_with_search
+from .c3dpo_refine import refine, refine_with_search, search_round
 from .c3dpo_stage1 import best_hypotheses, train_networks
 from .c3dpo_views import Views, prepare_views
 from .empca import impute_rank3
@@ -78,8 +84,15 @@ class C3DPOConfig:
         canonicalization_weight: weight of the canonicalisation loss against reprojection.
         deformation_weight: weight of the deformation energy ``|X - B_0|^2`` (both stages).
         augment_in_plane: rotate each training frame by a random in-plane angle.
-        n_refine_steps: Adam steps of stage 2 (per-frame refinement); 0 skips it.
-        refine_lr: its initial learning rate (cosine decay to 0).
+        n_refine_steps: Adam steps of stage 2 (per-frame refinement), at most, in each round;
+            0 skips it.
+        refine_lr: its initial learning rate (cosine decay to 0 over ``n_refine_steps``).
+        refine_tol: a refinement round has converged when the mean loss of its last 50 steps is
+            within this fraction of the 50 before; its learning rate then decays to 0 over 50
+            more steps and the round ends (``c3dpo_refine.refine``); 0 runs every step. A round
+            after a pose search that turned few frames starts near its optimum and ends early; a
+            looser tolerance (0.01) stops the rounds before a search too soon, and the car's
+            rotations come out worse (``benchmarks/RESULTS.md``, "Design choices").
         n_pose_rounds: rounds of the per-frame pose search (``pose_search``: every frame tries
             the 24 octahedral turns of its pose and keeps the one with the lowest loss), each
             followed by another ``n_refine_steps`` of joint refinement; 0 skips it. Needs
@@ -87,13 +100,15 @@ class C3DPOConfig:
         pose_search_steps: Adam steps refining each candidate pose before they are compared.
         seed: the one seed of every random draw (initialisation, batches, augmentation).
         mirror_start: perspective only: fit twice, from the rigid factorisation's mean shape
-            and from its mirror image (depth negated), and keep the fit with the lower final
-            refinement loss. The rigid factorisation is an orthographic model, so its shape is
+            and from its mirror image (depth negated), and go on with the start of lower
+            refinement loss after the first round of the pose search (with ``n_pose_rounds = 0``,
+            at the end). The rigid factorisation is an orthographic model, so its shape is
             determined only up to this reflection (the Necker ambiguity); perspective breaks
-            the tie, but a start on the wrong side does not always cross over, and its final
-            loss is then an order of magnitude higher (``benchmarks/RESULTS.md``, "NR-SFM
-            reliability"). It doubles the fit time. Orthographic fits ignore it (the two
-            starts are equivalent there).
+            the tie, but a start on the wrong side does not always cross over, and its loss is
+            then several times higher once the pose search has run (before it, the two can be
+            close; ``benchmarks/RESULTS.md``, "Design choices"). Each start needs its own stage
+            1: stage 1's fit mirrored is a worse start than stage 1 from the mirrored shape.
+            Orthographic fits ignore it (the two starts are equivalent there).
         hidden_behind: orthographic only: after the fit, mirror the whole solution (basis and
             rotations, ``reflected``) if it puts the hidden keypoints in front of the visible
             ones. An orthographic camera sees a shape and its mirror image (depth negated) the
@@ -120,6 +135,7 @@ class C3DPOConfig:
     augment_in_plane: bool = True
     n_refine_steps: int = 800
     refine_lr: float = 1e-2
+    refine_tol: float = 0.001
     n_pose_rounds: int = 2
     pose_search_steps: int = 40
     seed: int = 0
@@ -231,31 +247,56 @@ def fit_c3dpo(keypoints: torch.Tensor, visibility: torch.Tensor | None = None, c
     starts = [rigid]
     if views.perspective and config.mirror_start:
         starts.append(mirror_depth(rigid))
-    fits = [_fit_from(start, views, config, device, progress) for start in starts]
-    return min(fits, key=_final_loss)
+    fits = [_start_fit(*_train_from(start, views, config, device, progress), views, config, progress)
+            for start in starts]
+    fit = min(fits, key=lambda f: _final_loss(f[3]))
+    return _finish_fit(*fit, views, config, progress)
 
 
-def _final_loss(fit: C3DPOResult) -> float:
-    """The loss a fit ended on: its last refinement step, else its last 50 stage-1 steps."""
-    if fit.history["refine"]:
-        return fit.history["refine"][-1]
-    tail = fit.history["reprojection"][-50:]
+def _final_loss(history: dict) -> float:
+    """The loss a fit has reached: its last refinement step, else its last 50 stage-1 steps."""
+    if history["refine"]:
+        return history["refine"][-1]
+    tail = history["reprojection"][-50:]
     return sum(tail) / len(tail)
 
 
-def _fit_from(mean_shape: torch.Tensor, views: Views, config: C3DPOConfig, device,
-              progress: bool) -> C3DPOResult:
-    """Both stages from one initial mean shape (K, 3) in normalised units."""
+def _train_from(mean_shape: torch.Tensor, views: Views, config: C3DPOConfig, device, progress: bool):
+    """Stage 1 from an initial mean shape (K, 3) in normalised units: (model, history)."""
     generator = torch.Generator().manual_seed(config.seed)
     model = C3DPOModel(views.q.shape[1], config.n_basis, config.n_hypotheses, config.hidden, config.n_layers,
                        unit_mean=views.perspective, generator=generator).to(device)
     with torch.no_grad():
         model.basis.mean.copy_(mean_shape)
-    history = train_networks(model, views, config, generator, progress)
+    return model, train_networks(model, views, config, generator, progress)
+
+
+def _start_fit(model: C3DPOModel, history: dict, views: Views, config: C3DPOConfig, progress: bool):
+    """From a trained stage 1: Phi's best hypotheses, the refinement and the first round of the
+    pose search, where the two mirror starts part (``C3DPOConfig.mirror_start``).
+
+    Returns:
+        (model, alpha (N, D), R (N, 3, 3), history).
+    """
     with torch.no_grad():
         alpha, R = best_hypotheses(model, views, config.eps)
-    alpha, R, history["refine"], history["pose_switched"] = refine_with_search(
-        model, views, alpha, R, config, fix_basis=False, progress=progress)
+    history["refine"], history["pose_switched"] = [], []
+    if config.n_refine_steps > 0:
+        alpha, R, history["refine"] = refine(model, views, alpha, R, config, False, progress)
+        if config.n_pose_rounds > 0:
+            alpha, R, more, turned = search_round(model, views, alpha, R, config, False, progress)
+            history["refine"] += more
+            history["pose_switched"].append(turned)
+    return model, alpha, R, history
+
+
+def _finish_fit(model: C3DPOModel, alpha: torch.Tensor, R: torch.Tensor, history: dict, views: Views,
+                config: C3DPOConfig, progress: bool) -> C3DPOResult:
+    """The remaining rounds of the pose search, the handedness of an orthographic fit, the result."""
+    for _ in range(config.n_pose_rounds - 1 if config.n_refine_steps > 0 else 0):
+        alpha, R, more, turned = search_round(model, views, alpha, R, config, False, progress)
+        history["refine"] += more
+        history["pose_switched"].append(turned)
     reflected = not views.perspective and config.hidden_behind and hidden_in_front(model, views, alpha, R)
     if reflected:
         with torch.no_grad():
@@ -292,7 +333,7 @@ def _check_config(config: C3DPOConfig) -> None:
             raise ValueError(f"config.{name} must be True or False, got {getattr(config, name)!r}.")
     if not 0 <= config.warmup < 1:
         raise ValueError(f"config.warmup must be in [0, 1), got {config.warmup!r}.")
-    for name in ("canonicalization_weight", "deformation_weight"):
+    for name in ("canonicalization_weight", "deformation_weight", "refine_tol"):
         value = getattr(config, name)
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
             raise ValueError(f"config.{name} must be a finite number >= 0, got {value!r}.")
