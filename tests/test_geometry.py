@@ -280,9 +280,10 @@ def test_perspective_translation_with_a_precomputed_normal_matrix_is_the_same_so
     X_rot, t, w = _scene()
     rays = G.pixel_rays(G.project_perspective(X_rot + t[:, None], K_HAND), K_HAND)
     normal = G.perspective_normal_matrix(rays, w)
-    assert torch.equal(G.perspective_translation(X_rot, rays, w, normal=normal), G.perspective_translation(X_rot, rays, w))
-    torch.testing.assert_close(G.perspective_translation(X_rot, rays, w, normal=G.perspective_normal_matrix(rays, w, 0.0)),
-                               t, atol=1e-8, rtol=0)
+    plain = G.perspective_translation(X_rot, rays, w)
+    assert torch.equal(G.perspective_translation(X_rot, rays, w, normal=normal), plain)
+    exact = G.perspective_normal_matrix(rays, w, damping=0.0)
+    torch.testing.assert_close(G.perspective_translation(X_rot, rays, w, normal=exact), t, atol=1e-8, rtol=0)
 
 
 def test_perspective_translation_single_point_is_guarded():
